@@ -53,6 +53,9 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = [
     "EntryGrid",
     "ParabolicKernel",
+    "ObserverParabolicKernel",
+    "solve_observer_parabolic_kernel",
+    "solve_observer_parabolic_kernel_for",
     "solve_parabolic_kernel",
     "solve_parabolic_kernel_for",
 ]
@@ -1135,3 +1138,113 @@ def solve_parabolic_kernel_for(plant: Plant, *, mu_c: float, n: int = 200, tol: 
     theta = [(lambda z, f=f: f(z=z)) for f in plant.theta]
     return solve_parabolic_kernel(theta=theta, F=plant.F, Q0=plant.Q0, mu_c=mu_c, n=n, tol=tol,
                                   max_sweeps=max_sweeps, error_estimate=error_estimate, extrapolate=extrapolate)
+
+
+# --------------------------------------------------------------------------------------------
+# the observer kernel P-bar of (app:k1o), by duality with the controller kernel
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ObserverParabolicKernel:
+    """The observer kernel P-bar of (app:k1o), lines 1-4, on 0 <= z <= zeta <= 1, and F-bar_0.
+
+    It is the image of the controller kernel Y = ``dual`` (:class:`ParabolicKernel` of (app:k1)
+    for Theta, F_check = Theta F^T Theta^{-1}, Q_0 and mu = mu_o) under the map (derived in
+    ``docs/methods-observer.md``, checked against the equations in ``tests/kernels``)
+
+        P-bar(z, zeta) = Theta(z) Y^T(zeta, z) Theta^{-1}(zeta),
+        F-bar_0(zeta) = F~_0,Y^T(zeta) Theta^{-1}(zeta)   (strictly upper triangular),
+
+    so that P-bar(z, 1) Theta(1) = Theta(z) Y^T(1, z), (P-bar Theta)_zeta(z, 1) = Theta(z) Y_z^T(1, z)
+    and P-bar(1, 1) = Y^T(1, 1).  The inverse kernel of e~_w = e_w + int_z^1 P-bar_I e_w follows
+    from Y's: P-bar_I(z, zeta) = Theta(z) Y_I^T(zeta, z) Theta^{-1}(zeta).
+    """
+
+    dual: ParabolicKernel
+    theta: tuple[ScalarFn, ...] = field(repr=False)
+
+    @property
+    def m(self) -> int:
+        return self.dual.m
+
+    @property
+    def diagnostics(self) -> SolverDiagnostics:
+        return self.dual.diagnostics
+
+    def _th(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=float)
+        return np.stack([np.broadcast_to(f(s), s.shape) for f in self.theta], axis=-1)
+
+    def map(self, Y: np.ndarray, z: np.ndarray, zeta: np.ndarray) -> np.ndarray:
+        """Theta(z) Y^T Theta^{-1}(zeta) for an array Y (..., m, m) of dual values at (zeta, z)."""
+        return self._th(z)[..., :, None] * np.swapaxes(Y, -1, -2) / self._th(zeta)[..., None, :]
+
+    def P_bar(self, z: np.ndarray | float, zeta: np.ndarray | float) -> np.ndarray:
+        """P-bar(z, zeta), shape ``broadcast(z, zeta).shape + (m, m)``; NaN where zeta < z."""
+        z, zeta = np.broadcast_arrays(np.asarray(z, dtype=float), np.asarray(zeta, dtype=float))
+        return self.map(self.dual.P(zeta, z), z, zeta)
+
+    def P_bar_at_1(self, z: np.ndarray | float) -> np.ndarray:
+        """P-bar(z, 1) Theta(1) = Theta(z) Y^T(1, z): the kernel of M_w in (obsgain1b)."""
+        z = np.asarray(z, dtype=float)
+        return self._th(z)[..., :, None] * np.swapaxes(self.dual.P_at_1(z), -1, -2)
+
+    def PTheta_zeta_at_1(self, z: np.ndarray | float) -> np.ndarray:
+        """(P-bar(z) Theta)_zeta(1) = Theta(z) Y_z^T(1, z): the kernel of the e~_w(1) term of H-bar_1."""
+        z = np.asarray(z, dtype=float)
+        return self._th(z)[..., :, None] * np.swapaxes(self.dual.P_z_at_1(z), -1, -2)
+
+    @property
+    def P_bar_11(self) -> np.ndarray:
+        """P-bar(1, 1) = Y^T(1, 1) (diagonal), the factor of e~_w(1) in (hyprfref3ot)."""
+        return np.swapaxes(self.dual.P_diagonal(np.array([1.0]))[0], -1, -2)
+
+    def F0_bar(self, zeta: np.ndarray | float) -> np.ndarray:
+        """F-bar_0(zeta) of (obset2), strictly upper triangular."""
+        zeta = np.asarray(zeta, dtype=float)
+        return np.swapaxes(self.dual.F0_tilde(zeta), -1, -2) / self._th(zeta)[..., None, :]
+
+
+def solve_observer_parabolic_kernel(
+    *,
+    theta: Sequence[Callable[[np.ndarray], np.ndarray] | float],
+    F: Callable[[np.ndarray], np.ndarray] | np.ndarray,
+    Q0: Sequence[float] | np.ndarray,
+    mu_o: float,
+    n: int = 200,
+    tol: float = 1e-10,
+    max_sweeps: int = 200,
+    error_estimate: bool = True,
+) -> ObserverParabolicKernel:
+    """Solve the parabolic observer kernel equations (app:k1o), lines 1-4,
+
+        Theta P-bar_zz - (P-bar(z) Theta)_{zeta zeta}(zeta) = -(F(z) + mu_o I) P-bar       (app:o1)
+        P-bar_z(0, zeta) = Q_0 P-bar(0, zeta) - F-bar_0(zeta)                              (app:k1o), 2
+        Theta P-bar'(z, z) + Theta P-bar_z(z, z) + (P-bar(z) Theta)_zeta(z) = -(F(z) + mu_o I)
+        P-bar(z, z) Theta(z) - Theta(z) P-bar(z, z) = 0,  P-bar(0, 0) = Q_0                (app:o2)
+
+    on 0 <= z <= zeta <= 1, by solving the controller equations (app:k1) for F_check =
+    Theta F^T Theta^{-1} with :func:`solve_parabolic_kernel` and mapping (see
+    :class:`ObserverParabolicKernel`).  Parameters as for :func:`solve_parabolic_kernel`.
+    """
+    th = [_as_scalar_fn(f) for f in theta]
+    m = len(th)
+    Ff = _as_matrix_fn(F, m)
+
+    def F_check(z: np.ndarray) -> np.ndarray:
+        z = np.asarray(z, dtype=float)
+        t = np.stack([np.broadcast_to(f(z), z.shape) for f in th], axis=-1)
+        return t[..., :, None] * np.swapaxes(np.asarray(Ff(z), dtype=float), -1, -2) / t[..., None, :]
+
+    Y = solve_parabolic_kernel(theta=th, F=F_check, Q0=Q0, mu_c=mu_o, n=n, tol=tol, max_sweeps=max_sweeps,
+                               error_estimate=error_estimate)
+    return ObserverParabolicKernel(dual=Y, theta=tuple(th))
+
+
+def solve_observer_parabolic_kernel_for(plant: Plant, *, mu_o: float, n: int = 200, tol: float = 1e-10,
+                                        max_sweeps: int = 200, error_estimate: bool = True) -> ObserverParabolicKernel:
+    """:func:`solve_observer_parabolic_kernel` with Theta, F and Q_0 of ``plant``."""
+    theta = [(lambda z, f=f: f(z=z)) for f in plant.theta]
+    return solve_observer_parabolic_kernel(theta=theta, F=plant.F, Q0=plant.Q0, mu_o=mu_o, n=n, tol=tol,
+                                           max_sweeps=max_sweeps, error_estimate=error_estimate)

@@ -1,0 +1,601 @@
+"""The observer of Section IV, built stage by stage, every kernel by duality with the controller's.
+
+Stage 1, the observer backstepping transformation (bcoordobs): P-bar and F-bar_0 (app:k1o, lines
+1-4) through the dual controller kernel of :func:`~backstepping.kernels.parabolic.
+solve_observer_parabolic_kernel`, K-bar and A-bar_0 (app:k1o, lines 5-7) through
+:func:`~backstepping.kernels.hyperbolic.solve_observer_hyperbolic_kernel`; M_w of (obsgain1b).
+
+Stage 2, the operators H-bar_i of (obset2) restricted to e~_- (the columns the decoupling needs), by
+composing the plant's operators with the transformations (not by transcribing the appendix, whose
+H-bar_1^5 and R-bar carry slips, ``docs/errata.md``):
+
+    H-bar_1[e~] = T-bar_w H_1 T-bar_x^{-1}[e~] - T-bar_w[(P-bar Theta)_zeta(., 1)] H-bar_3[e~],
+    H-bar_2[e~] = H_2[T-bar_x^{-1} e~] - H_2^1 e~_-(0),   H-bar_3[e~] = H_3[T-bar_x^{-1} e~] - H_3^1 e~_-(0).
+
+Stage 3, the observer decoupling equations (Ke:fso) for N-bar, solved by the controller's solver
+through the map of Lemma 2's proof, N~(z, zeta) = Lambda^-(1 - z) N-bar^T(zeta, 1 - z) Theta^{-1}(zeta),
+and the kernel Q-bar of (app:k2o) (reflection of (app:k2)).
+
+Stage 4, the gains in the paper's backward order (Section VI): ^-L~ (obsg2a) -> L~_w (obsg2b) ->
+L_w, L (obsgain1a), (obsgain1b); L_0 = H_2^1, L_1 = H_3^1.
+
+Derivations: ``docs/methods-observer.md``.  Grid integrals use the one trapezoid rule of the package
+(:func:`~backstepping.kernels.volterra.trapezoid_weights`); integrals against the z^{-1/2}-singular
+^-L~ use graded Gauss rules split at its jumps and at the jump lines of K-bar.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..kernels.hyperbolic import ObserverHyperbolicKernel, solve_observer_hyperbolic_kernel_for
+from ..kernels.parabolic import ObserverParabolicKernel, solve_observer_parabolic_kernel_for
+from ..kernels.volterra import inverse_parabolic_kernel, trapezoid_weights
+from ..plant import Plant, PlantError
+from .target import mu_max
+
+__all__ = [
+    "ObserverDesign",
+    "ObserverKernels",
+    "design_observer",
+    "observer_kernels",
+    "require_strict_feedforward",
+]
+
+
+def require_strict_feedforward(plant: Plant) -> None:
+    """Refuse a plant that is not in strict feedforward form (Definition 2), naming the condition."""
+    form = plant.strict_feedforward()
+    if not form.holds:
+        raise PlantError(
+            f"the observer needs strict feedforward form (Definition 2); fails: {form.reason()}",
+            key="coupling",
+        )
+
+
+# ----------------------------------------------------------------------------- grid helpers
+def _interp_fn(z: np.ndarray, values: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """Piecewise cubic (4-point Lagrange) interpolation of (N+1, r, c) grid samples as a callable."""
+    from .state_feedback import _cubic_grid_function
+
+    return _cubic_grid_function(z, values)  # type: ignore[no-any-return]
+
+
+def _upper_integral(K: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """int_{z_k}^1 K(z_k, s) f(s) ds on the uniform grid (trapezoid): K (N+1, N+1, r, q), f (N+1, q, c)."""
+    n = K.shape[0] - 1
+    w = trapezoid_weights(n, upper=True) / n
+    return np.einsum("ab,abij,bjk->aik", w, K, f)
+
+
+def _lower_integral(K: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """int_0^{z_k} K(z_k, s) f(s) ds on the uniform grid (trapezoid)."""
+    n = K.shape[0] - 1
+    w = trapezoid_weights(n) / n
+    return np.einsum("ab,abij,bjk->aik", w, K, f)
+
+
+def _full_integral(f: np.ndarray) -> np.ndarray:
+    """int_0^1 f(s) ds over axis 0 (trapezoid)."""
+    n = f.shape[0] - 1
+    w = np.full(n + 1, 1.0 / n)
+    w[[0, -1]] *= 0.5
+    return np.tensordot(w, f, axes=(0, 0))
+
+
+def _smoothstep_rule(lo: float, hi: float, panels: int, order: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss rule on [lo, hi] after s = lo + (hi - lo)(3t^2 - 2t^3): exact enough for integrands
+    with (s - lo)^{-1/2} or (hi - s)^{-1/2} ends (the Jacobian 6t(1-t) cancels them)."""
+    gx, gw = np.polynomial.legendre.leggauss(order)
+    edges = np.linspace(0.0, 1.0, panels + 1)
+    t = (0.5 * (gx[None, :] + 1.0) * np.diff(edges)[:, None] + edges[:-1, None]).ravel()
+    wt = (0.5 * gw[None, :] * np.diff(edges)[:, None]).ravel()
+    s = lo + (hi - lo) * (3 * t**2 - 2 * t**3)
+    return s, wt * (hi - lo) * 6 * t * (1 - t)
+
+
+def _rule(lo: float, hi: float, breaks: np.ndarray, panels: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_smoothstep_rule` on each piece of [lo, hi] cut at ``breaks``."""
+    pts = np.unique(np.concatenate([[lo, hi], breaks[(breaks > lo) & (breaks < hi)]]))
+    ss, ws = [], []
+    for a, b in zip(pts[:-1], pts[1:], strict=True):
+        if b - a <= 1e-14:
+            continue
+        k = max(2, int(np.ceil(panels * (b - a))))
+        s, w = _smoothstep_rule(float(a), float(b), k)
+        ss.append(s)
+        ws.append(w)
+    if not ss:
+        return np.zeros(0), np.zeros(0)
+    return np.concatenate(ss), np.concatenate(ws)
+
+
+# ----------------------------------------------------------------------------- stage 1
+@dataclass(frozen=True)
+class ObserverKernels:
+    """The kernels of (bcoordobs) with the grid samples the later stages use.
+
+    ``P_bar_values[k, l]`` = P-bar(z_k, z_l) for l >= k (0 below), ``P_bar_I_values`` likewise
+    for the inverse kernel; ``K_bar_minus[k, l]`` = K-bar(z_k, z_l) E_- for l <= k (n x n_-, 0 above);
+    ``M_w`` (N+1, n_-, n_-) of (obsgain1b).
+    """
+
+    plant: Plant
+    mu_o: float
+    n: int
+    P: ObserverParabolicKernel
+    K: ObserverHyperbolicKernel
+    mu_max: float
+    grid: np.ndarray = field(repr=False)
+    P_bar_values: np.ndarray = field(repr=False)
+    P_bar_I_values: np.ndarray = field(repr=False)
+    K_bar_minus: np.ndarray = field(repr=False)
+    M_w: np.ndarray = field(repr=False)
+
+    @property
+    def alpha_o(self) -> float:
+        """alpha_o = mu-bar_max - mu_o (Theorem 2); mu-bar_max = mu_max (same spectrum, target.py)."""
+        return self.mu_max - self.mu_o
+
+    def T_w(self, f: np.ndarray) -> np.ndarray:
+        """T-bar_w[f] = f + int_z^1 P-bar_I(z, s) f(s) ds on the grid, f (N+1, m, c)."""
+        return f + _upper_integral(self.P_bar_I_values, f)
+
+    def T_w_inverse(self, f: np.ndarray) -> np.ndarray:
+        """T-bar_w^{-1}[f] = f - int_z^1 P-bar(z, s) f(s) ds on the grid, f (N+1, m, c)."""
+        return f - _upper_integral(self.P_bar_values, f)
+
+
+def observer_kernels(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverKernels:
+    """Solve (app:k1o) for P-bar, F-bar_0, K-bar, A-bar_0 by duality, P-bar_I by reciprocity, and
+    M_w(z) = -T-bar_w[P-bar(., 1) Theta(1)](z) of (obsgain1b)."""
+    require_strict_feedforward(plant)
+    if not np.isfinite(mu_o):
+        raise PlantError("mu_o must be a finite number", key="--mu-o")
+    mm = mu_max(plant)
+    if mm - mu_o >= 0:
+        raise PlantError(
+            f"mu_o = {mu_o:g} gives alpha_o = mu_max - mu_o = {mm - mu_o:.4g} >= 0 (Theorem 2 needs alpha_o < 0; "
+            f"mu_max = {mm:.6g})",
+            key="--mu-o",
+        )
+    m = plant.n_minus
+    z = np.linspace(0.0, 1.0, n + 1)
+    P = solve_observer_parabolic_kernel_for(plant, mu_o=mu_o, n=n)
+    K = solve_observer_hyperbolic_kernel_for(plant, n=n, columns="minus")
+    # P-bar and P-bar_I on the grid from the dual kernel Y and its resolvent Y_I (lower, [a, b] = (z_a, z_b))
+    Y_I = inverse_parabolic_kernel(P.dual, n=n)
+    Zg, Sg = np.meshgrid(z, z, indexing="ij")
+    Yv = P.dual.P(Zg, Sg)
+    Yv[-1] = P.dual.P_at_1(z)
+    Yv[np.arange(n + 1), np.arange(n + 1)] = P.dual.P_diagonal(z)
+    Yv = np.nan_to_num(Yv)
+    # P-bar(z_k, z_l) = Theta(z_k) Y^T(z_l, z_k) Theta^{-1}(z_l): index [k, l] <- Y[l, k]
+    Pb = P.map(np.swapaxes(Yv, 0, 1), Zg, Sg)
+    PbI = P.map(np.swapaxes(np.nan_to_num(Y_I.values), 0, 1), Zg, Sg)
+    Kv = np.nan_to_num(K.K_bar(Zg, Sg))  # (N+1, N+1, n, m), zero above the diagonal
+    Kv = np.where((Sg <= Zg)[:, :, None, None], Kv, 0.0)
+    f = P.P_bar_at_1(z)
+    M_w = -(f + _upper_integral(PbI, f))
+    _ = m
+    return ObserverKernels(plant=plant, mu_o=float(mu_o), n=n, P=P, K=K, mu_max=mm, grid=z,
+                           P_bar_values=Pb, P_bar_I_values=PbI, K_bar_minus=Kv, M_w=M_w)
+
+
+# ----------------------------------------------------------------------------- stage 2
+@dataclass(frozen=True)
+class ObserverCouplings:
+    """H-bar_1, H-bar_2, H-bar_3 of (obset2) acting on e~_- (columns n_-), on the design grid.
+
+    H-bar_1[E_- e~_-](z) = c0(z) e~_-(0) + L(z) e~_-(z) + int_0^z V(z, s) e~_-(s) ds
+    + int_z^1 U(z, s) e~_-(s) ds + int_0^1 F(z, s) e~_-(s) ds;  H-bar_{2,-}, H-bar_{3,-} are the
+    kernels (N+1, n_-, n_-) of int_0^1 H-bar_{i,-}(s) e~_-(s) ds.  ``V``, ``U`` are zero outside
+    their triangles.  All zero for a plant without H couplings but H_3^1 (the paper's example 2).
+    """
+
+    c0: np.ndarray
+    L: np.ndarray
+    V: np.ndarray
+    U: np.ndarray
+    F: np.ndarray
+    H2: np.ndarray
+    H3: np.ndarray
+
+    @property
+    def any_distributed(self) -> bool:
+        return bool(np.any(self.L) or np.any(self.V) or np.any(self.U) or np.any(self.F))
+
+
+def _compose_lower(A: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """X(z, zeta) = int_zeta^z A(z, s) K(s, zeta) ds for zeta <= z (trapezoid), A (N+1, N+1, r, q),
+    K lower (N+1, N+1, q, c).  O(N^3)."""
+    n = A.shape[0] - 1
+    out = np.zeros(A.shape[:2] + (A.shape[2], K.shape[3]))
+    for a in range(1, n + 1):
+        # s from zeta to z_a: weights of the trapezoid rule on [z_b, z_a] for every b <= a
+        w = np.zeros((a + 1, a + 1))  # [b, s]
+        for b in range(a):
+            w[b, b:a + 1] = 1.0
+            w[b, b] = w[b, a] = 0.5
+        out[a, : a + 1] = np.einsum("bs,sij,sbjk->bik", w / n, A[a, : a + 1], K[: a + 1, : a + 1])
+    return out
+
+
+def _compose_fredholm(A: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """X(z, zeta) = int_zeta^1 A(z, s) K(s, zeta) ds (trapezoid), K lower."""
+    n = A.shape[0] - 1
+    w = trapezoid_weights(n, upper=True) / n  # [zeta, s]: s >= zeta
+    return np.einsum("bs,asij,sbjk->abik", w, A, K)
+
+
+def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
+    """The e~_- columns of H-bar_1, H-bar_2, H-bar_3 (obset2), by composition (see module docstring).
+
+    With e = E_- e~_- - int_0^z K-bar_-(z, s) e~_-(s) ds and e_+(1) = -int_0^1 ^+K-bar_-(1, s) e~_-(s) ds:
+    H_1 T-bar_x^{-1} = H_1^1 delta(0) + H_1^3 E_- delta(. - z) + sigma V~ + F~ with
+    V~ = H_1^4 E_- - H_1^3 K-bar_- - int_zeta^z H_1^4 K-bar_-,
+    F~ = H_1^5 E_- - int_zeta^1 H_1^5 K-bar_- - H_1^2 ^+K-bar_-(1, zeta);
+    then T-bar_w = I + int_z^1 P-bar_I acts from the left (the local term becomes the upper kernel
+    P-bar_I(z, zeta) H_1^3(zeta) E_-), and -T-bar_w[(P-bar Theta)_zeta(., 1)] H-bar_{3,-} is added.
+    """
+    plant = kernels.plant
+    z = kernels.grid
+    n1 = z.size
+    m = plant.n_minus
+    Zg, Sg = np.meshgrid(z, z, indexing="ij")
+    Kb = kernels.K_bar_minus  # (N+1, N+1, n, m)
+    Kb1_plus = Kb[-1, :, m:, :]  # ^+K-bar_-(1, zeta): (N+1, p, m)
+
+    def integral_block(name: str, point: str) -> np.ndarray:
+        """H-bar_{i,-}(zeta) of H_i^3 (integral) and H_i^2 (x_+(1)) after T-bar_x^{-1}."""
+        out = np.zeros((n1, m, m))
+        if plant.has(f"{name}_3"):
+            h3 = plant.block(f"{name}_3")(z)  # (N+1, m, n)
+            w = trapezoid_weights(n1 - 1, upper=True) / (n1 - 1)  # [zeta, s]
+            out += h3[:, :, :m] - np.einsum("bs,sij,sbjk->bik", w, h3, Kb)
+        if plant.has(point):
+            out -= np.einsum("ij,bjk->bik", plant.block(point).value(), Kb1_plus)
+        return out
+
+    H2 = integral_block("H2", "H2_2")
+    H3 = integral_block("H3", "H3_2")
+    c0 = np.zeros((n1, m, m))
+    L = np.zeros((n1, m, m))
+    Vt = np.zeros((n1, n1, m, m))
+    Ft = np.zeros((n1, n1, m, m))
+    if plant.has("H1_1"):
+        c0 = kernels.T_w(plant.block("H1_1")(z))
+    if plant.has("H1_3"):
+        h13 = plant.block("H1_3")(z)  # (N+1, m, n)
+        L = h13[:, :, :m].copy()
+        Vt -= np.einsum("aij,abjk->abik", h13, Kb)
+    if plant.has("H1_4"):
+        h14 = plant.block("H1_4")(Zg, Sg) * (Sg <= Zg)[:, :, None, None]
+        Vt += h14[:, :, :, :m] - _compose_lower(h14, Kb)
+    if plant.has("H1_5"):
+        h15 = plant.block("H1_5")(Zg, Sg)
+        Ft += h15[:, :, :, :m] - _compose_fredholm(h15, Kb)
+    if plant.has("H1_2"):
+        Ft -= np.einsum("aij,bjk->abik", plant.block("H1_2")(z), Kb1_plus)
+    low = (Sg <= Zg)[:, :, None, None]
+    Vt = Vt * low
+    PbI = kernels.P_bar_I_values
+    # T-bar_w from the left: the lower kernel gains W = int_{max(z, zeta)}^1 P-bar_I(z, s) V~(s, zeta) ds
+    # (continuous; put into F), the Fredholm kernel gains int_z^1 P-bar_I F~, the local term the
+    # upper kernel P-bar_I(z, zeta) L(zeta)
+    n = n1 - 1
+    Ft_total = Ft + np.einsum("as,asij,sbjk->abik", trapezoid_weights(n, upper=True) / n, PbI, Ft) if np.any(Ft) else Ft
+    if np.any(Vt):
+        W = np.zeros_like(Vt)
+        for a in range(n1):
+            for b in range(n1):
+                lo = max(a, b)
+                if lo >= n:
+                    continue
+                wts = np.full(n1 - lo, 1.0 / n)
+                wts[[0, -1]] *= 0.5
+                W[a, b] = np.einsum("s,sij,sjk->ik", wts, PbI[a, lo:], Vt[lo:, b])
+        Ft_total = Ft_total + W
+    U = PbI * L[None, :, :, :] if np.any(L) else np.zeros((n1, n1, m, m))
+    if plant.has("H1_3"):
+        U = np.einsum("abij,bjk->abik", PbI, L) * (Sg >= Zg)[:, :, None, None]
+    if np.any(H3):
+        g = kernels.T_w(kernels.P.PTheta_zeta_at_1(z))  # (N+1, m, m)
+        Ft_total = Ft_total - np.einsum("aij,bjk->abik", g, H3)
+    return ObserverCouplings(c0=c0, L=L, V=Vt, U=U, F=Ft_total, H2=H2, H3=H3)
+
+
+# ----------------------------------------------------------------------------- stage 3
+def observer_decoupling_equations(kernels: ObserverKernels, couplings: ObserverCouplings, *, n: int | None = None):  # type: ignore[no-untyped-def]
+    """Solve the observer decoupling equations (Ke:fso),
+
+        (N-bar(z) Lambda^-)_zeta(zeta) = -Theta N-bar_zz + mu_o N-bar + R-bar_-(z, zeta)       (feqpdeo)
+        N-bar_z(0, zeta) = -int_0^1 F-bar_0(s) N-bar(s, zeta) ds + H-bar_{2,-}(zeta)            (feqrb1o)
+        N-bar(1, zeta) = H-bar_{3,-}(zeta)                                                     (feqrb2o)
+        N-bar(z, 1) Lambda^-(1) = -M_w(z) (G_3^2)^{-1}                                          (feqico)
+
+    with R-bar_- = -H-bar_{1,-} + M_w(z) (G_3^2)^{-1} (A-bar_{0,-}(zeta) - G_3^2 P-bar(1, 1) H-bar_{3,-}(zeta))
+    (the sign of the last term derived: errata), through Lemma 2's map
+    N~(z, zeta) = Lambda^-(1 - z) N-bar^T(zeta, 1 - z) Theta^{-1}(zeta), which turns them into (Ke:fs)
+    for Lambda^-(1 - z), F~_0 -> Theta F-bar_0^T = F~_0 of the dual parabolic kernel, B(z) =
+    Lambda^-(1 - z) H-bar_{2,-}^T(1 - z), Dirichlet data Lambda^-(1 - z) H-bar_{3,-}^T(1 - z),
+    N~(0, zeta) = -(G_3^2)^{-T} M_w^T(zeta) Theta^{-1}(zeta) and the source
+    -Lambda^-(1 - z) R-bar_-^T(zeta, 1 - z) Theta^{-1}(zeta) (moving line zeta = 1 - z).
+    Returns the :class:`~backstepping.kernels.decoupling.DecouplingSolution` of N~.
+    """
+    from ..kernels.decoupling import solve_decoupling
+    from .state_feedback import _grid_kernel, _lower_kernel, _positional
+
+    plant = kernels.plant
+    m = plant.n_minus
+    z = kernels.grid
+    G32 = plant.block("G3_2").value()
+    G32inv = np.linalg.inv(G32)
+    lam = [f for f in plant.lam[:m]]
+
+    def lam_at(s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=float)
+        return np.stack([np.broadcast_to(np.asarray(f(z=s), dtype=float), s.shape) for f in lam], axis=-1)
+
+    def th_at(s: np.ndarray) -> np.ndarray:
+        return np.asarray(plant.Theta(s), dtype=float)
+
+    Mw = _interp_fn(z, kernels.M_w)
+    A0m = kernels.K.A_bar0  # (..., m, m), strictly upper
+    P11 = kernels.P.P_bar_11
+    H3fn = _interp_fn(z, couplings.H3) if np.any(couplings.H3) else None
+    H2fn = _interp_fn(z, couplings.H2) if np.any(couplings.H2) else None
+    # H-bar_1's kernel is V below the diagonal, U above it, plus the continuous F.  Written as
+    # (F + U_ext) + sigma(z - zeta)(V - U_ext), U_ext continuous across the diagonal (U(z, zeta)
+    # above it, its diagonal trace U(z, z) below); V and U are interpolated up to the diagonal from
+    # their own side (``_lower_kernel``: the solver differentiates the jump's trace along the line)
+    Ffn = _grid_kernel(z, couplings.F) if np.any(couplings.F) else None
+    Vfn = _lower_kernel(z, couplings.V) if np.any(couplings.V) else None
+    Ufn = None
+    if np.any(couplings.U):
+        Ur = _lower_kernel(z, couplings.U[::-1, ::-1])  # U(a, b), b >= a, reflected onto the lower triangle
+
+        def Ufn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            a, b = np.broadcast_arrays(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+            return Ur(1.0 - a, 1.0 - np.maximum(a, b))
+
+    def Ffull(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+        out = None
+        if Ffn is not None:
+            out = Ffn(a, b)
+        if Ufn is not None:
+            out = Ufn(a, b) if out is None else out + Ufn(a, b)
+        return out
+
+    def jump(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        out = Vfn(a, b) if Vfn is not None else 0.0
+        return out - Ufn(a, b) if Ufn is not None else out
+
+    def bar_source(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """R-bar_-(a, b) without the local term, with the upper kernel on both sides of the diagonal."""
+        a, b = np.broadcast_arrays(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+        inner = np.asarray(A0m(b), dtype=float)
+        if H3fn is not None:
+            inner = inner - np.einsum("ij,jk,...kl->...il", G32, P11, H3fn(b))
+        out = np.einsum("...ij,jk,...kl->...il", Mw(a), G32inv, inner)
+        f = Ffull(a, b)
+        return out if f is None else out - f
+
+    def mapped(fun: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        # -Lambda^-(1 - z) f^T(zeta, 1 - z) Theta^{-1}(zeta)
+        def g(zz: np.ndarray, ss: np.ndarray) -> np.ndarray:
+            zz, ss = np.broadcast_arrays(np.asarray(zz, dtype=float), np.asarray(ss, dtype=float))
+            v = np.swapaxes(fun(ss, 1.0 - zz), -1, -2)
+            return -lam_at(1.0 - zz)[..., :, None] * v / th_at(ss)[..., None, :]
+        return g
+
+    R_full = mapped(bar_source)
+    R_lower = None
+    if Vfn is not None or Ufn is not None:
+        R_lower = mapped(lambda a, b: -jump(a, b))
+    delta = None
+    if np.any(couplings.L):
+        Lfn = _interp_fn(z, couplings.L)
+
+        def delta(s: np.ndarray) -> np.ndarray:  # C(z) of C(z) delta(zeta - 1 + z): +Lambda(1-z) L^T(1-z) Theta^{-1}(1-z)
+            s = np.asarray(s, dtype=float)
+            return lam_at(1.0 - s)[..., :, None] * np.swapaxes(Lfn(1.0 - s), -1, -2) / th_at(1.0 - s)[..., None, :]
+
+    def N0(s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=float)
+        return -np.einsum("ji,...kj->...ik", G32inv, Mw(s)) / th_at(s)[..., None, :]
+
+    def boundary(fn: Callable[[np.ndarray], np.ndarray] | None) -> Callable[[np.ndarray], np.ndarray] | None:
+        if fn is None:
+            return None
+        return lambda s: lam_at(1.0 - np.asarray(s, dtype=float))[..., :, None] * np.swapaxes(fn(1.0 - np.asarray(s, dtype=float)), -1, -2)
+
+    lam_check = [(lambda s, f=f: f(z=1.0 - np.asarray(s, dtype=float))) for f in lam]
+    return solve_decoupling(
+        lam_minus=lam_check,
+        theta=_positional(plant.theta),
+        mu_c=kernels.mu_o,
+        F0=kernels.P.dual.F0_tilde,
+        B=boundary(H2fn),
+        dirichlet=boundary(H3fn),
+        N0=N0,
+        R_full=R_full,
+        R_lower=R_lower,
+        delta_coefficient=delta,
+        n=n or kernels.n,
+        source_line="antidiagonal",
+    )
+
+
+@dataclass(frozen=True)
+class ObserverDesign:
+    """Every kernel and gain of Section IV and the predicted decay rate alpha_o (Theorem 2)."""
+
+    kernels: ObserverKernels
+    couplings: ObserverCouplings
+    N_tilde: object  # DecouplingSolution of the mapped (Ke:fso)
+    Q: object  # ObserverCascadeKernel of (app:k2o)
+    gamma_sing: np.ndarray
+    gains: object  # ObserverGains
+    L_tilde_w: np.ndarray = field(repr=False)  # (N+1, m, m) on the grid
+
+    @property
+    def plant(self) -> Plant:
+        return self.kernels.plant
+
+    @property
+    def mu_o(self) -> float:
+        return self.kernels.mu_o
+
+    @property
+    def alpha_o(self) -> float:
+        return self.kernels.alpha_o
+
+    def N_bar(self, z: np.ndarray | float, zeta: np.ndarray | float) -> np.ndarray:
+        """N-bar(z, zeta) = Theta(z) N~^T(1 - zeta, z) Lambda^-(zeta)^{-1} (Lemma 2's map inverted)."""
+        z, zeta = np.broadcast_arrays(np.asarray(z, dtype=float), np.asarray(zeta, dtype=float))
+        plant = self.plant
+        m = plant.n_minus
+        Nt = self.N_tilde(1.0 - zeta, z)  # type: ignore[operator]
+        th = np.asarray(plant.Theta(z), dtype=float)
+        lam = np.asarray(plant.Lambda(zeta), dtype=float)[..., :m]
+        return th[..., :, None] * np.swapaxes(Nt, -1, -2) / lam[..., None, :]
+
+
+def _lam_minus(plant: Plant, s: np.ndarray) -> np.ndarray:
+    return np.asarray(plant.Lambda(np.asarray(s, dtype=float)), dtype=float)[..., : plant.n_minus]
+
+
+def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesign:
+    """The whole observer of Section IV: (app:k1o), (Ke:fso), (app:k2o), then (obsgain2), (obsgain1)."""
+    from ..kernels.cascade import solve_observer_cascade_kernel
+    from ..simulate.feedback import GainFunction
+    from ..simulate.observer import ObserverGains
+    from .state_feedback import _one_sided_limit
+
+    kernels = observer_kernels(plant, mu_o=mu_o, n=n)
+    couplings = observer_couplings(kernels)
+    Nt = observer_decoupling_equations(kernels, couplings)
+    m, ntot = plant.n_minus, plant.n
+    z = kernels.grid
+    G32 = plant.block("G3_2").value()
+    P11 = kernels.P.P_bar_11
+    lam1 = _lam_minus(plant, np.array([1.0]))[0]
+    H3fn = _interp_fn(z, couplings.H3) if np.any(couplings.H3) else None
+    # Gamma-bar_0 = A-bar_{0,-} - G_3^2 P-bar(1,1) H-bar_{3,-} - G_3^2 N-bar_z(1, zeta)   (app:k2o)
+    # N-bar_z(1, zeta) = [flux(1 - zeta)]^T Lambda^-(zeta)^{-1}, flux = c z^{-1/2} + regular(z)
+    c = Nt.flux_singular_coefficient  # (m, m)
+    gamma_sing = -G32 @ c.T / lam1[None, :]
+
+    def gamma_reg(s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=float)
+        lam = _lam_minus(plant, s)
+        out = np.asarray(kernels.K.A_bar0(s), dtype=float).copy()
+        if H3fn is not None:
+            out -= np.einsum("ij,jk,...kl->...il", G32, P11, H3fn(s))
+        reg = np.swapaxes(Nt.flux_regular(1.0 - s), -1, -2) / lam[..., None, :]
+        out -= np.einsum("ij,...jk->...ik", G32, reg)
+        # the z^{-1/2} term with Lambda^-(zeta) instead of Lambda^-(1): bounded remainder
+        gap = np.clip(1.0 - s, 0.0, None)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            fac = np.where(gap[..., None] > 0, (1.0 / lam - 1.0 / lam1) / np.sqrt(np.where(gap > 0, gap, 1.0))[..., None], 0.0)
+        out -= np.einsum("ij,...jk->...ik", G32, c.T * fac[..., None, :])
+        return out
+
+    Q = solve_observer_cascade_kernel(lam_minus=[(lambda s, f=f: f(z=np.asarray(s, dtype=float))) for f in plant.lam[:m]],
+                                      gamma_bar_reg=gamma_reg, gamma_bar_sing=gamma_sing, n=n)
+    # ^-L~(z) = -Q-bar(z, 0) Lambda^-(0) (obsg2a) = -Lambda^-(z) Y^T(1, 1 - z): singular part
+    # c_L z^{-1/2}, c_L[i, j] = -lambda_i(0) c_Y[j, i] for the diagonal-type entries of the mirror
+    bt = Q.mirror.boundary_trace  # type: ignore[attr-defined]
+    lam0 = _lam_minus(plant, np.array([0.0]))[0]
+    cL = np.zeros((m, m))
+    interior = []
+    for i in range(m):
+        for j in range(m):
+            cy = bt.singular_coefficient[j, i] if np.isfinite(bt.singular_coefficient[j, i]) else 0.0
+            if cy == 0.0:
+                continue
+            if bt.zeta_star[j, i] >= 1.0 - 1e-14:
+                cL[i, j] = -lam0[i] * cy
+            else:
+                interior.append((i, j, float(bt.zeta_star[j, i])))
+    if interior:
+        raise NotImplementedError(f"interior singular points of the observer gain ^-L~ are not supported yet: {interior}")
+    jumps_Lt = np.array(sorted({1.0 - float(b) for row in bt.jumps for col in row for b in col}))
+    jumps_Lt = jumps_Lt[(jumps_Lt > 0) & (jumps_Lt < 1)]
+
+    def Lt_bounded(s: np.ndarray) -> np.ndarray:
+        """^-L~(s) - c_L s^{-1/2} (bounded)."""
+        s = np.asarray(s, dtype=float)
+        lam = _lam_minus(plant, s)
+        reg = np.swapaxes(bt.regular(1.0 - s), -1, -2)
+        out = -lam[..., :, None] * reg
+        with np.errstate(divide="ignore", invalid="ignore"):
+            fac = np.where(s[..., None] > 0, (lam - lam0) / np.sqrt(np.where(s > 0, s, 1.0))[..., None], 0.0)
+        # -Lambda(s) c_Y^T s^{-1/2} = c_L s^{-1/2} - (Lambda(s) - Lambda(0)) c_Y^T s^{-1/2}
+        out += fac[..., :, None] * (cL / lam0[:, None])
+        return out
+
+    def Lt(s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=float)
+        return Lt_bounded(s) + cL * (s ** -0.5)[..., None, None]
+
+    # L~_w(z) = H-bar_{1,-}^1(z) + N-bar(z, 0) Lambda^-(0) + int_0^1 N-bar(z, s) ^-L~(s) ds   (obsg2b)
+    # N-bar(z, 0) Lambda^-(0) = Theta(z) N~^T(1, z); N-bar(z, s) = Theta(z) N~^T(1 - s, z) Lambda^-(s)^{-1}
+    th = np.asarray(plant.Theta(z), dtype=float)
+    Nend = Nt.at_end(z)  # (N+1, m, m): N~(1, z)
+    Ltw = couplings.c0 + th[:, :, None] * np.swapaxes(Nend, -1, -2)
+    s, w = _rule(0.0, 1.0, jumps_Lt, panels=48)
+    Ls = Lt(s) / _lam_minus(plant, s)[..., :, None]  # Lambda^-(s)^{-1} ^-L~(s)
+    Nts = Nt(1.0 - s[:, None] * np.ones((1, z.size)), np.ones((s.size, 1)) * z[None, :])  # (S, Z, m, m): N~(1 - s, z)
+    Ltw = Ltw + th[:, :, None] * np.einsum("s,szji,sjk->zik", w, Nts, Ls)
+    # L_w = T-bar_w^{-1}[L~_w] (obsgain1b)
+    Lw = kernels.T_w_inverse(Ltw)
+    # L(z) = T-bar_x^{-1}[L~](z) - K-bar(z, 0) Lambda_-(0) (obsgain1a), L~ = E_- ^-L~:
+    # L = E_- ^-L~(z) - int_0^z K-bar_-(z, s) ^-L~(s) ds - K-bar(z, 0) E_- Lambda^-(0)
+    K = kernels.K
+    kjumps = K.jumps_at_0()
+    steps = np.union1d(kjumps[(kjumps > 0) & (kjumps < 1)], jumps_Lt)
+    if steps.size:
+        steps = steps[np.concatenate([[True], np.diff(steps) > 1e-9])]
+    abscissa = np.union1d(z, steps)
+    left = np.searchsorted(abscissa, steps)  # b itself: the value from below (z -> b-)
+    absc = np.insert(abscissa, left + 1, np.nextafter(steps, 2.0))
+    at_left = left + np.arange(steps.size)
+    at_right = at_left + 1
+    Lb = np.zeros((absc.size, ntot, m))
+    Lb[:, :m, :] = Lt_bounded(absc)
+    # one-sided limits where the bounded part has a sqrt-type end: z = 0 and both sides of each step
+    ends = np.concatenate([[0.0], steps, steps])
+    sign = np.concatenate([[1.0], -np.ones(steps.size), np.ones(steps.size)])
+    Lb[np.concatenate([[0], at_left, at_right]), :m, :] = _one_sided_limit(Lt_bounded, ends, sign)
+    # K-bar(z, 0) Lambda_-(0): at a jump z* of K-bar(., 0) the side z -> z*- is the diagonal's ("above")
+    Lb -= K.K_bar_at_0(absc)
+    if steps.size:
+        Lb[at_left] += K.K_bar_at_0(absc[at_left]) - K.K_bar_at_0(absc[at_left], side="above")
+        Lb[at_right] += K.K_bar_at_0(absc[at_right]) - K.K_bar_at_0(steps, side="below")
+    # int_0^z K-bar_-(z, s) ^-L~(s) ds, split at the jump lines of K-bar at level z and the jumps of ^-L~
+    for q, zq in enumerate(absc):
+        if zq <= 0.0:
+            continue
+        br = [jumps_Lt]
+        for jl in K.jump_lines:
+            v = np.asarray(jl.zeta(np.array([min(zq, 1.0)])), dtype=float)
+            br.append(v[np.isfinite(v)])
+        sq, wq = _rule(0.0, float(min(zq, 1.0)), np.concatenate(br), panels=32)
+        Kq = np.nan_to_num(K.K_bar(np.full(sq.shape, min(zq, 1.0)), sq))  # (S, n, m)
+        Lb[q] -= np.einsum("s,sij,sjk->ik", wq, Kq, Lt(sq))
+    L_sing = np.zeros((ntot, m))
+    L_sing[:m] = cL
+    gains = ObserverGains(
+        L_w=GainFunction(z, Lw),
+        L_0=plant.block("H2_1").value() if plant.has("H2_1") else np.zeros((m, m)),
+        L_1=plant.block("H3_1").value(),
+        L=GainFunction(absc, Lb),
+        L_singular=L_sing if np.any(L_sing) else None,
+    )
+    return ObserverDesign(kernels=kernels, couplings=couplings, N_tilde=Nt, Q=Q, gamma_sing=gamma_sing,
+                          gains=gains, L_tilde_w=Ltw)
