@@ -1,4 +1,4 @@
-"""Plant (and later controller/observer) as one system; time integration; results."""
+"""Plant (and controller) as one system; time integration; results.  The observer: :mod:`.observer`."""
 
 from __future__ import annotations
 
@@ -54,6 +54,11 @@ class SimulationResult:
     dt: float
     steps: int
     diagnostics: dict[str, float] = field(default_factory=dict)
+    #: estimates of the observer (obs) (modes ``observer``, ``compensator``; None otherwise)
+    w_hat: np.ndarray | None = None  # (nt, n_-, Nw+1)
+    x_hat: np.ndarray | None = None  # (nt, n, Nx+1)
+    #: the norm of (w - w_hat, x - x_hat) (modes ``observer``, ``compensator``)
+    error_norm: np.ndarray | None = None  # (nt,)
 
 
 def _default_dt(plant: Plant, n_x: int) -> float:
