@@ -469,6 +469,10 @@ def _lam_minus(plant: Plant, s: np.ndarray) -> np.ndarray:
     return np.asarray(plant.Lambda(np.asarray(s, dtype=float)), dtype=float)[..., : plant.n_minus]
 
 
+#: graded abscissae of L above z = 0 and above its steps (offsets h 2^-j, j = 1.._GRADE)
+_GRADE = 12
+
+
 def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesign:
     """The whole observer of Section IV: (app:k1o), (Ke:fso), (app:k2o), then (obsgain2), (obsgain1)."""
     from ..kernels.cascade import solve_observer_cascade_kernel
@@ -512,7 +516,7 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesig
     bt = Q.mirror.boundary_trace  # type: ignore[attr-defined]
     lam0 = _lam_minus(plant, np.array([0.0]))[0]
     cL = np.zeros((m, m))
-    interior = []
+    interior: list[tuple[int, int, float, float]] = []  # (i, j, b, c_Y[j, i]): c (z - b)^{-1/2}, z > b
     for i in range(m):
         for j in range(m):
             cy = bt.singular_coefficient[j, i] if np.isfinite(bt.singular_coefficient[j, i]) else 0.0
@@ -521,27 +525,45 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesig
             if bt.zeta_star[j, i] >= 1.0 - 1e-14:
                 cL[i, j] = -lam0[i] * cy
             else:
-                interior.append((i, j, float(bt.zeta_star[j, i])))
-    if interior:
-        raise NotImplementedError(f"interior singular points of the observer gain ^-L~ are not supported yet: {interior}")
+                interior.append((i, j, 1.0 - float(bt.zeta_star[j, i]), float(cy)))
     jumps_Lt = np.array(sorted({1.0 - float(b) for row in bt.jumps for col in row for b in col}))
     jumps_Lt = jumps_Lt[(jumps_Lt > 0) & (jumps_Lt < 1)]
+    # the interior singular terms of ^-L~: c_b (z - b)^{-1/2} for z > b, c_b[i, j] = -lambda_i(b) c_Y[j, i]
+    sing_points: list[tuple[float, np.ndarray]] = []
+    for i, j, b, cy in interior:
+        cb = np.zeros((m, m))
+        cb[i, j] = -float(_lam_minus(plant, np.array([b]))[0, i]) * cy
+        sing_points.append((b, cb))
+
+    def _sing_part(s: np.ndarray) -> np.ndarray:
+        """The singular terms of ^-L~ at s (s > 0): c_L s^{-1/2} + sum_b c_b (s - b)^{-1/2} [s > b]."""
+        out = cL * (s ** -0.5)[..., None, None]
+        for b, cb in sing_points:
+            gap = s - b
+            with np.errstate(divide="ignore", invalid="ignore"):
+                out = out + cb * np.where(gap > 0, np.abs(gap) ** -0.5, 0.0)[..., None, None]
+        return out
 
     def Lt_bounded(s: np.ndarray) -> np.ndarray:
-        """^-L~(s) - c_L s^{-1/2} (bounded)."""
+        """^-L~(s) minus its singular terms (bounded)."""
         s = np.asarray(s, dtype=float)
         lam = _lam_minus(plant, s)
         reg = np.swapaxes(bt.regular(1.0 - s), -1, -2)
         out = -lam[..., :, None] * reg
         with np.errstate(divide="ignore", invalid="ignore"):
             fac = np.where(s[..., None] > 0, (lam - lam0) / np.sqrt(np.where(s > 0, s, 1.0))[..., None], 0.0)
-        # -Lambda(s) c_Y^T s^{-1/2} = c_L s^{-1/2} - (Lambda(s) - Lambda(0)) c_Y^T s^{-1/2}
-        out += fac[..., :, None] * (cL / lam0[:, None])
+            # -Lambda(s) c_Y^T s^{-1/2} = c_L s^{-1/2} - (Lambda(s) - Lambda(0)) c_Y^T s^{-1/2}
+            out += fac[..., :, None] * (cL / lam0[:, None])
+            for i, j, b, cy in interior:
+                gap = s - b
+                li = _lam_minus(plant, s)[..., i]
+                lb = float(_lam_minus(plant, np.array([b]))[0, i])
+                out[..., i, j] -= np.where(gap > 0, (li - lb) * cy / np.sqrt(np.where(gap > 0, gap, 1.0)), 0.0)
         return out
 
     def Lt(s: np.ndarray) -> np.ndarray:
         s = np.asarray(s, dtype=float)
-        return Lt_bounded(s) + cL * (s ** -0.5)[..., None, None]
+        return Lt_bounded(s) + _sing_part(s)
 
     # L~_w(z) = H-bar_{1,-}^1(z) + N-bar(z, 0) Lambda^-(0) + int_0^1 N-bar(z, s) ^-L~(s) ds   (obsg2b)
     # N-bar(z, 0) Lambda^-(0) = Theta(z) N~^T(1, z); N-bar(z, s) = Theta(z) N~^T(1 - s, z) Lambda^-(s)^{-1}
@@ -561,7 +583,13 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesig
     steps = np.union1d(kjumps[(kjumps > 0) & (kjumps < 1)], jumps_Lt)
     if steps.size:
         steps = steps[np.concatenate([[True], np.diff(steps) > 1e-9])]
-    abscissa = np.union1d(z, steps)
+    # graded abscissae h 2^-j above z = 0 and above each step: the bounded part of L behaves like
+    # b0 + b1 sqrt(z - b) there (the traces of Q-bar are series in sqrt), which a uniform P1 gain
+    # resolves to O(sqrt h) only in the first cell, and the error system is sensitive to it
+    h = 1.0 / kernels.n
+    starts = np.concatenate([[0.0], steps])
+    graded = (starts[:, None] + h * 2.0 ** -np.arange(1.0, _GRADE + 1.0)[None, :]).ravel()
+    abscissa = np.union1d(np.union1d(z, steps), graded[graded < 1.0])
     left = np.searchsorted(abscissa, steps)  # b itself: the value from below (z -> b-)
     absc = np.insert(abscissa, left + 1, np.nextafter(steps, 2.0))
     at_left = left + np.arange(steps.size)
@@ -590,12 +618,18 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesig
         Lb[q] -= np.einsum("s,sij,sjk->ik", wq, Kq, Lt(sq))
     L_sing = np.zeros((ntot, m))
     L_sing[:m] = cL
+    L_points = []
+    for b, cb in sing_points:
+        full = np.zeros((ntot, m))
+        full[:m] = cb
+        L_points.append((b, full))
     gains = ObserverGains(
         L_w=GainFunction(z, Lw),
         L_0=plant.block("H2_1").value() if plant.has("H2_1") else np.zeros((m, m)),
         L_1=plant.block("H3_1").value(),
         L=GainFunction(absc, Lb),
         L_singular=L_sing if np.any(L_sing) else None,
+        L_singular_points=tuple(L_points),
     )
     return ObserverDesign(kernels=kernels, couplings=couplings, N_tilde=Nt, Q=Q, gamma_sing=gamma_sing,
                           gains=gains, L_tilde_w=Ltw)

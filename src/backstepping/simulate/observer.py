@@ -129,6 +129,9 @@ class ObserverGains:
     L: GainFunction  # (n, n_-) bounded part, function of z
     #: (n, n_-): L(z) = L.bounded(z) + L_singular * z**-0.5 (singular at z = 0)
     L_singular: np.ndarray | None = None
+    #: further singular terms of L: (b, c) adds c (z - b)^{-1/2} for z > b (interior points where a
+    #: non-diagonal G_3^2 makes Gamma-bar_0 singular off the diagonal)
+    L_singular_points: tuple[tuple[float, np.ndarray], ...] = ()
 
 
 def zero_observer_gains(plant: Plant) -> ObserverGains:
@@ -248,6 +251,23 @@ def singular_antiderivative(z: np.ndarray, *, point: float, side: str) -> np.nda
     raise ValueError(f"side must be 'left' or 'right', not {side!r}")
 
 
+def p1_antiderivative(gain: GainFunction, x: np.ndarray) -> np.ndarray:
+    """int_0^x k(s) ds of the P1 (bounded) part of ``gain`` at the points x, exactly (jumps,
+    represented by two abscissae a rounding error apart, included): (len(x), rows, cols)."""
+    za = np.asarray(gain.zeta, dtype=float)
+    va = np.asarray(gain.values, dtype=float)
+    x = np.asarray(x, dtype=float)
+    cum = np.concatenate([np.zeros((1,) + va.shape[1:]), np.cumsum(0.5 * (va[1:] + va[:-1]) * np.diff(za)[:, None, None], axis=0)])
+    i = np.clip(np.searchsorted(za, x, side="right") - 1, 0, za.size - 2)
+    t = np.clip(x - za[i], 0.0, None)[:, None, None]
+    slope = (va[i + 1] - va[i]) / np.maximum(za[i + 1] - za[i], 1e-300)[:, None, None]
+    out = cum[i] + t * va[i] + 0.5 * t**2 * slope
+    if za[0] > 0.0:  # constant continuation below the first abscissa
+        below = x < za[0]
+        out[below] = (x[below] - za[0])[:, None, None] * va[0]
+    return out
+
+
 def hyperbolic_gain_nodal(
     gain: GainFunction,
     *,
@@ -255,6 +275,7 @@ def hyperbolic_gain_nodal(
     singular_at_0: np.ndarray | None,
     n_minus: int,
     weights: str = "stencil",
+    singular_right: tuple[tuple[float, np.ndarray], ...] = (),
 ) -> np.ndarray:
     """The gain L(z) of (hypsyso) at the FD nodes, row j as component j's equation sees it: (n+1, rows, cols).
 
@@ -273,10 +294,23 @@ def hyperbolic_gain_nodal(
     at a component's inflow node is not used (its row holds a boundary condition)."""
     from .hyperbolic import upwind_derivative
 
-    bounded = GainFunction(gain.zeta, gain.values)(grid.nodes)  # (n+1, rows, cols)
+    from .hyperbolic import upwind_derivative as _D
+
+    if weights == "stencil":
+        # the bounded part too as D_j applied to its exact antiderivative: where the P1 gain jumps
+        # (L jumps where K-bar(., 0) does) pointwise samples are O(1) wrong in the cell of the jump
+        # and the error depends on where the jump falls between nodes; the antiderivative form is
+        # the FD analogue of the cell average there and O(h^3) where the gain is smooth
+        G = p1_antiderivative(gain, grid.nodes)
+        bounded = np.stack(
+            [np.asarray(_D(grid.n, grid.h, inflow_at_one=j < n_minus) @ G[:, j, :]) for j in range(G.shape[1])], axis=1
+        )
+    else:
+        bounded = GainFunction(gain.zeta, gain.values)(grid.nodes)  # (n+1, rows, cols)
     terms: list[tuple[float, str, np.ndarray]] = [(b, "left", np.asarray(c, float)) for b, c in gain.terms()]
     if singular_at_0 is not None and np.any(singular_at_0):
         terms.append((0.0, "right", np.asarray(singular_at_0, float)))
+    terms += [(float(b), "right", np.asarray(c, float)) for b, c in singular_right if np.any(c)]
     L = bounded.copy()
     rows = bounded.shape[1]
     for point, side, c in terms:
@@ -312,7 +346,8 @@ def parabolic_injection(disc: DiscretePlant, *, L_w: GainFunction, L_0: np.ndarr
 
 
 def hyperbolic_injection(
-    disc: DiscretePlant, *, L: GainFunction, L_singular: np.ndarray | None
+    disc: DiscretePlant, *, L: GainFunction, L_singular: np.ndarray | None,
+    singular_right: tuple[tuple[float, np.ndarray], ...] = (),
 ) -> np.ndarray:
     """Rows of the hyperbolic nodes in ``ell``: L(z) in (hypsyso) and Q_+ in x_hat_+(0) = Q_+ y (hyprfref3o).
 
@@ -323,7 +358,7 @@ def hyperbolic_injection(
     m, n, gx = disc.m, disc.n, disc.grid_x
     p = disc.plant
     ell = np.zeros((disc.size, m))
-    Lx = hyperbolic_gain_nodal(L, grid=gx, singular_at_0=L_singular, n_minus=m)  # (Nx+1, n, m)
+    Lx = hyperbolic_gain_nodal(L, grid=gx, singular_at_0=L_singular, n_minus=m, singular_right=singular_right)
     for j in range(n):
         rows = disc.x_index(j)
         if j < m:
@@ -356,7 +391,7 @@ def observer_injection(disc: DiscretePlant, gains: ObserverGains) -> np.ndarray:
     phi_X, _ = flux_injection(disc, L_w=gains.L_w, L_1=gains.L_1)
     return (
         parabolic_injection(disc, L_w=gains.L_w, L_0=gains.L_0, L_1=gains.L_1)
-        + hyperbolic_injection(disc, L=gains.L, L_singular=gains.L_singular)
+        + hyperbolic_injection(disc, L=gains.L, L_singular=gains.L_singular, singular_right=gains.L_singular_points)
         + np.asarray(disc.flux_users @ phi_X)
     )
 

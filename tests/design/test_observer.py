@@ -1,0 +1,170 @@
+"""The observer of Section IV: the discretised error system (obse) has the target's spectrum.
+
+For a plant in strict feedforward form the error system is equivalent to the target (obset3): the
+transport e~_+ vanishes after D_+, the cascade e-bar_- after D_-, and what remains is the parabolic
+cascade (parasysoet3)-(obsprb), whose spectrum is the union of the Sturm-Liouville spectra of
+theta_i d^2/dz^2 (v'(0) = 0, v(1) = 0) shifted by -mu_o (Theorem 2: alpha_o = mu_max - mu_o).
+
+The error system is the plant's DAE with the output injection of the observer gains
+(:func:`~backstepping.simulate.observer.observer_error_system`); its finite eigenvalues are those of
+the pencil (A_e, M_e).  As in ``test_other_plants.py`` the parabolic grid's O(h_w^2) eigenvalue
+error is removed by Richardson extrapolation from n_w = 24 and 48 (n_x = 96); what is left is the
+design's error on its grid plus a sim-grid remainder.
+
+Plants:
+
+* the paper's example 2 (mu_o = 6: alpha_o = -8.3193);
+* ``OBS_1X1``: n_- = 1, n_+ = 1 with every coupling block of (HGmat) an observer allows but H_3^3
+  (H_1^1 ... H_1^5, H_2^1 ... H_2^3, H_3^1, H_3^2; H_3^3 is left out because of the simulator's
+  spurious algebraic loop, see README limits);
+* ``OBS_2X0``: n_- = 2, n_+ = 0, Volterra H_1^4, integral H_2^3, non-diagonal H_3^1 and G_3^2 (the
+  latter makes Gamma-bar_0 non-diagonal: ^-L~ gets an interior (z - b)^{-1/2} singularity);
+* ``OBS_1X2``: n_- = 1, n_+ = 2, H_1^2 and H_3^2 on x_+(1), Fredholm H_1^5, negative H_3^1;
+
+all with spatially varying theta, lambda, F, A and non-zero Q_0, Q_+, Q_-, and random plants of the
+class (hypothesis).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import strategies as st
+
+from backstepping.design.observer import design_observer
+from backstepping.design.target import target_eigenvalues
+from backstepping.plantfile import load_plant, loads_plant
+from backstepping.simulate.observer import observer_error_system
+from backstepping.simulate.system import discretise
+
+EXAMPLES = "src/backstepping/examples/"
+
+OBS_1X1 = """
+name = "observer: n_- = 1, n_+ = 1, all observer couplings but H3_3"
+[parabolic]
+theta = ["1 + z/2 + 0.1*sin(3*z)"]
+F = [["2 + sin(pi*z)"]]
+Q0 = [-0.5]
+[hyperbolic]
+lambda = ["3 + z", "-2 - sin(z)"]
+A = [["0", "0.5*cos(z)"], ["1 - z", "0"]]
+Qplus = [[0.7]]
+Qminus = [[0.5]]
+[coupling]
+H1_1 = [["z*(1-z)"]]
+H1_2 = [["exp(-z)"]]
+H1_3 = [["sin(pi*z)", "1/2"]]
+H1_4 = [["z*zeta", "1"]]
+H1_5 = [["cos(z - zeta)", "z"]]
+H2_1 = [[0.5]]
+H2_2 = [[0.2]]
+H2_3 = [["1 + zeta", "zeta"]]
+H3_1 = [[2]]
+H3_2 = [[0.3]]
+G3_2 = [[1]]
+[initial]
+w = ["cos(pi*z/2)"]
+x = ["sin(pi*z)", "1 - z"]
+"""
+
+OBS_2X0 = """
+name = "observer: n_- = 2, n_+ = 0"
+[parabolic]
+theta = ["1.5 + 0.3*z^2", "0.8 - 0.2*sin(pi*z)"]
+F = [["1 + z", "0.5*cos(pi*z)"], ["exp(-z)", "2 - z^2"]]
+Q0 = [0.5, -0.4]
+[hyperbolic]
+lambda = ["4 + cos(z)", "2 + z/2"]
+A = [["0", "1 + z"], ["-0.5*exp(z)", "0"]]
+[coupling]
+H1_4 = [["exp(-(z - zeta))", "0"], ["0", "sin(pi*zeta)*(1+z)"]]
+H2_3 = [["1", "zeta"], ["0", "2 - zeta"]]
+H3_1 = [[1, 0], [-0.5, 1.5]]
+G3_2 = [[1, 0], [0.5, 2]]
+[initial]
+w = ["cos(pi*z/2)", "1 - z^2"]
+x = ["sin(pi*z)", "z"]
+"""
+
+OBS_1X2 = """
+name = "observer: n_- = 1, n_+ = 2"
+[parabolic]
+theta = ["0.9 + 0.2*z"]
+F = [["3*cos(z)"]]
+Q0 = [1.0]
+[hyperbolic]
+lambda = ["2.5 + z", "-1.5 - z/2", "-3 + sin(z)"]
+A = [["0", "0.4", "0.2*z"], ["0.5*exp(-z)", "0", "0.3"], ["-0.4", "0.2", "0"]]
+Qplus = [[0.5], [-0.3]]
+Qminus = [[0.4, -0.6]]
+[coupling]
+H1_2 = [["z", "1 - z"]]
+H1_5 = [["cos(z + zeta)", "0", "z*zeta"]]
+H3_1 = [[-1.5]]
+H3_2 = [[0.2, 0.1]]
+G3_2 = [[1.2]]
+[initial]
+w = ["cos(pi*z/2)"]
+x = ["sin(pi*z)", "z", "1 - z"]
+"""
+
+
+def _finite_eigenvalues(M, A, count: int) -> np.ndarray:  # type: ignore[no-untyped-def]
+    ev = sla.eig(A.toarray(), M.toarray(), right=False)
+    ev = ev[np.isfinite(ev)]
+    return ev[np.argsort(-ev.real)][:count]
+
+
+def error_spectrum(plant, gains, *, n_x: int = 96, count: int = 3) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Rightmost eigenvalues of the discretised error system, Richardson-extrapolated in n_w (24, 48)."""
+    evs = []
+    for n_w in (24, 48):
+        M, A = observer_error_system(discretise(plant, n_w=n_w, n_x=n_x), gains)
+        evs.append(_finite_eigenvalues(M, A, count))
+    return (4 * evs[1] - evs[0]) / 3
+
+
+@lru_cache(maxsize=None)
+def _design(key: str, mu_o: float, n: int):  # type: ignore[no-untyped-def]
+    plant = load_plant(EXAMPLES + "paper-example-2.toml") if key == "example2" else loads_plant(globals()[key])
+    return plant, design_observer(plant, mu_o=mu_o, n=n)
+
+
+def test_example2_error_eigenvalues_are_the_target_spectrum_minus_mu_o() -> None:
+    """Example 2, mu_o = 6: lambda_1, lambda_2 of the error system against -8.31929, -11.39029."""
+    plant, d = _design("example2", 6.0, 200)
+    target = target_eigenvalues(plant, count=3) - 6.0
+    assert np.isclose(d.alpha_o, target[0]) and np.isclose(target[0], -8.319286, atol=1e-5)
+    ev = error_spectrum(plant, d.gains, n_x=96, count=2)
+    assert np.all(np.abs(ev.imag) < 1e-9)
+    rel = np.abs(ev.real - target[:2]) / np.abs(target[:2])
+    # measured: 1.6e-4, 1.0e-5
+    assert np.all(rel < 5e-4), (ev, target)
+
+
+@pytest.mark.parametrize("key,mu_o,n_x", [("OBS_1X1", 3.0, 192), ("OBS_2X0", 2.0, 192), ("OBS_1X2", 4.0, 384)])
+def test_other_plants_error_eigenvalues(key: str, mu_o: float, n_x: int) -> None:
+    """lambda_1 of the error system against the target's; measured relative errors 1.2e-4 (1x1),
+    5.3e-4 (2x0), ~5e-4 (1x2; its hyperbolic grid error is the largest: 3.5e-3 at n_x = 192)."""
+    plant, d = _design(key, mu_o, 100)
+    target = target_eigenvalues(plant, count=2) - mu_o
+    ev = error_spectrum(plant, d.gains, n_x=n_x, count=2)
+    assert abs(ev[0].imag) < 1e-9
+    assert abs(ev[0].real - target[0]) / abs(target[0]) < 2e-3, (ev, target)
+    # the next eigenvalue lies at or left of the target's second (or of the spurious transport modes)
+    assert ev[1].real < target[0] - 1.0
+
+
+def test_alpha_o_refusals() -> None:
+    """alpha_o >= 0 and plants outside Definition 2 are refused with the condition named."""
+    from backstepping.plant import PlantError
+
+    plant = load_plant(EXAMPLES + "paper-example-2.toml")
+    with pytest.raises(PlantError, match="alpha_o"):
+        design_observer(plant, mu_o=-10.0, n=50)
+    with pytest.raises(PlantError, match="G1_1 != 0"):
+        design_observer(load_plant(EXAMPLES + "paper-example-1.toml"), mu_o=6.0, n=50)
