@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -86,6 +87,19 @@ def _full_integral(f: np.ndarray) -> np.ndarray:
     return np.tensordot(w, f, axes=(0, 0))
 
 
+def _by_unique(fun: Callable[[np.ndarray], np.ndarray]) -> Callable[[np.ndarray], np.ndarray]:
+    """f(x) for an array x through its distinct values (the solvers evaluate 1-D data on 2-D
+    broadcast grids; the kernel traces behind A-bar_0 are costly to evaluate point by point)."""
+
+    def g(x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        u, inv = np.unique(x.ravel(), return_inverse=True)
+        v = np.asarray(fun(u), dtype=float)
+        return v[inv].reshape(x.shape + v.shape[1:])
+
+    return g
+
+
 def _smoothstep_rule(lo: float, hi: float, panels: int, order: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Gauss rule on [lo, hi] after s = lo + (hi - lo)(3t^2 - 2t^3): exact enough for integrands
     with (s - lo)^{-1/2} or (hi - s)^{-1/2} ends (the Jacobian 6t(1-t) cancels them)."""
@@ -132,8 +146,17 @@ class ObserverKernels:
     grid: np.ndarray = field(repr=False)
     P_bar_values: np.ndarray = field(repr=False)
     P_bar_I_values: np.ndarray = field(repr=False)
-    K_bar_minus: np.ndarray = field(repr=False)
     M_w: np.ndarray = field(repr=False)
+
+    @cached_property
+    def K_bar_minus(self) -> np.ndarray:
+        """K-bar(z_k, z_l) E_- on the grid for l <= k, 0 above (evaluated once, when a coupling needs it)."""
+        z = self.grid
+        Zg, Sg = np.meshgrid(z, z, indexing="ij")
+        Kv = np.nan_to_num(self.K.K_bar(Zg, Sg))  # (N+1, N+1, n, m)
+        out = np.where((Sg <= Zg)[:, :, None, None], Kv, 0.0)
+        out.setflags(write=False)
+        return out
 
     @property
     def alpha_o(self) -> float:
@@ -176,13 +199,11 @@ def observer_kernels(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverKern
     # P-bar(z_k, z_l) = Theta(z_k) Y^T(z_l, z_k) Theta^{-1}(z_l): index [k, l] <- Y[l, k]
     Pb = P.map(np.swapaxes(Yv, 0, 1), Zg, Sg)
     PbI = P.map(np.swapaxes(np.nan_to_num(Y_I.values), 0, 1), Zg, Sg)
-    Kv = np.nan_to_num(K.K_bar(Zg, Sg))  # (N+1, N+1, n, m), zero above the diagonal
-    Kv = np.where((Sg <= Zg)[:, :, None, None], Kv, 0.0)
     f = P.P_bar_at_1(z)
     M_w = -(f + _upper_integral(PbI, f))
     _ = m
     return ObserverKernels(plant=plant, mu_o=float(mu_o), n=n, P=P, K=K, mu_max=mm, grid=z,
-                           P_bar_values=Pb, P_bar_I_values=PbI, K_bar_minus=Kv, M_w=M_w)
+                           P_bar_values=Pb, P_bar_I_values=PbI, M_w=M_w)
 
 
 # ----------------------------------------------------------------------------- stage 2
@@ -246,7 +267,8 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
     n1 = z.size
     m = plant.n_minus
     Zg, Sg = np.meshgrid(z, z, indexing="ij")
-    Kb = kernels.K_bar_minus  # (N+1, N+1, n, m)
+    needs_K = any(plant.has(b) for b in ("H1_2", "H1_3", "H1_4", "H1_5", "H2_2", "H2_3", "H3_2", "H3_3"))
+    Kb = kernels.K_bar_minus if needs_K else np.zeros((n1, n1, plant.n, m))  # (N+1, N+1, n, m)
     Kb1_plus = Kb[-1, :, m:, :]  # ^+K-bar_-(1, zeta): (N+1, p, m)
 
     def integral_block(name: str, point: str) -> np.ndarray:
@@ -344,7 +366,7 @@ def observer_decoupling_equations(kernels: ObserverKernels, couplings: ObserverC
         return np.asarray(plant.Theta(s), dtype=float)
 
     Mw = _interp_fn(z, kernels.M_w)
-    A0m = kernels.K.A_bar0  # (..., m, m), strictly upper
+    A0m = _by_unique(kernels.K.A_bar0)  # (..., m, m), strictly upper
     P11 = kernels.P.P_bar_11
     H3fn = _interp_fn(z, couplings.H3) if np.any(couplings.H3) else None
     H2fn = _interp_fn(z, couplings.H2) if np.any(couplings.H2) else None
@@ -492,12 +514,13 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesig
     # Gamma-bar_0 = A-bar_{0,-} - G_3^2 P-bar(1,1) H-bar_{3,-} - G_3^2 N-bar_z(1, zeta)   (app:k2o)
     # N-bar_z(1, zeta) = [flux(1 - zeta)]^T Lambda^-(zeta)^{-1}, flux = c z^{-1/2} + regular(z)
     c = Nt.flux_singular_coefficient  # (m, m)
+    A0_bar = _by_unique(kernels.K.A_bar0)
     gamma_sing = -G32 @ c.T / lam1[None, :]
 
     def gamma_reg(s: np.ndarray) -> np.ndarray:
         s = np.asarray(s, dtype=float)
         lam = _lam_minus(plant, s)
-        out = np.asarray(kernels.K.A_bar0(s), dtype=float).copy()
+        out = np.asarray(A0_bar(s), dtype=float).copy()
         if H3fn is not None:
             out -= np.einsum("ij,jk,...kl->...il", G32, P11, H3fn(s))
         reg = np.swapaxes(Nt.flux_regular(1.0 - s), -1, -2) / lam[..., None, :]
@@ -606,16 +629,23 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesig
         Lb[at_left] += K.K_bar_at_0(absc[at_left]) - K.K_bar_at_0(absc[at_left], side="above")
         Lb[at_right] += K.K_bar_at_0(absc[at_right]) - K.K_bar_at_0(steps, side="below")
     # int_0^z K-bar_-(z, s) ^-L~(s) ds, split at the jump lines of K-bar at level z and the jumps of ^-L~
-    for q, zq in enumerate(absc):
+    rules = []
+    for zq in absc:
+        zq = float(min(zq, 1.0))
         if zq <= 0.0:
+            rules.append((np.zeros(0), np.zeros(0)))
             continue
         br = [jumps_Lt]
         for jl in K.jump_lines:
-            v = np.asarray(jl.zeta(np.array([min(zq, 1.0)])), dtype=float)
+            v = np.asarray(jl.zeta(np.array([zq])), dtype=float)
             br.append(v[np.isfinite(v)])
-        sq, wq = _rule(0.0, float(min(zq, 1.0)), np.concatenate(br), panels=32)
-        Kq = np.nan_to_num(K.K_bar(np.full(sq.shape, min(zq, 1.0)), sq))  # (S, n, m)
-        Lb[q] -= np.einsum("s,sij,sjk->ik", wq, Kq, Lt(sq))
+        rules.append(_rule(0.0, zq, np.concatenate(br), panels=12))
+    sq = np.concatenate([r[0] for r in rules])
+    wq = np.concatenate([r[1] for r in rules])
+    zq_all = np.concatenate([np.full(r[0].size, min(float(a), 1.0)) for r, a in zip(rules, absc, strict=True)])
+    terms = np.einsum("s,sij,sjk->sik", wq, np.nan_to_num(K.K_bar(zq_all, sq)), Lt(sq))
+    owner = np.concatenate([np.full(r[0].size, q) for q, r in enumerate(rules)])
+    np.subtract.at(Lb, owner, terms)
     L_sing = np.zeros((ntot, m))
     L_sing[:m] = cL
     L_points = []
