@@ -335,7 +335,13 @@ def _bad_simulate(tmp_path: Path, plant: Path, extra: list[str]) -> list[str]:
         (["--n-w", "2"], ["n_w must be"]),
         (["--n-x", "many"], ["--n-x", "invalid int value"]),
         (["--n-out", "1"], ["--n-out", "at least 2"]),
-        (["--mode", "observer"], ["--mode", "invalid choice", "open-loop"]),
+        (["--mode", "kalman"], ["--mode", "invalid choice", "open-loop", "observer", "compensator"]),
+        (["--mode", "observer"], ["--mode observer", "strict feedforward form (Definition 2)", "det G3_2 = 0", "G1_1 != 0"]),
+        (["--mode", "compensator"], ["--mode compensator", "Assumption 3", "det G3_2 = 0"]),
+        (["--mode", "state-feedback", "--mu-o", "6"], ["--mu-o", "uses no observer"]),
+        (["--mu-c", "3"], ["--mu-c", "uses no state feedback"]),
+        (["--design", "d.nc"], ["--design", "uses no design"]),
+        (["--n", "5"], ["--n", "at least 20"]),
         (["--input", "1", "--input", "2", "--input", "3"], ["--input", "given 3 times", "n_- = 2"]),
         (["--input", "q*t"], ["--input", "'q'"]),
         (["--input", "z"], ["--input", "'z'"]),
@@ -407,7 +413,7 @@ def test_help_and_version(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_modes_are_defined_in_one_place() -> None:
-    assert MODES == ("open-loop", "state-feedback")
+    assert MODES == ("open-loop", "state-feedback", "observer", "compensator")
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
     mode = next(a for a in sub.choices["simulate"]._actions if a.dest == "mode")  # type: ignore[index, union-attr]
@@ -698,3 +704,347 @@ def test_plot_refuses_unknown_formats(tmp_path: Path) -> None:
     assert files(tmp_path) == []
     assert "png" in plotting.supported_formats()
     assert results.ENGINE == "h5netcdf"
+
+
+# ------------------------------------------------- observer and compensator (Sections IV, V)
+ALPHA_C = -5.319286  # example 2, mu_c = 3 (Theorem 1)
+ALPHA_O = -8.319286  # example 2, mu_o = 6 (Theorem 2)
+OBSERVER_VARIABLES = {"P_bar", "K_bar", "N_bar", "Q_bar", "F0_bar", "A0_bar", "L_w", "L", "L_singular", "M_w", "L_0", "L_1"}
+STATE_FEEDBACK_VARIABLES = {"P", "P_I", "F0_tilde", "K", "A0_tilde", "N", "Q", "k_w", "k_x", "k_x_singular"}
+
+
+@pytest.fixture(scope="module")
+def both_designs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, object]]:
+    """``design EX2 --mu-c 3 --mu-o 6 --n 40 --json``: the file and the JSON facts."""
+    from contextlib import redirect_stdout
+
+    path = tmp_path_factory.mktemp("design") / "both.nc"
+    buffer = StringIO()
+    with redirect_stdout(buffer):
+        code = main(["design", str(EX2), "--mu-c", "3", "--mu-o", "6", "--n", "40", "--out", str(path), "--json"])
+    assert code == 0
+    return path, json.loads(buffer.getvalue())
+
+
+def test_design_both_json_and_file(both_designs: tuple[Path, dict[str, object]]) -> None:
+    path, facts = both_designs
+    assert CONTRACT_KEYS | {"alpha_c", "alpha_o", "mu_c", "mu_o"} <= set(facts)
+    assert facts["mu_c"] == 3.0 and facts["mu_o"] == 6.0
+    assert facts["alpha_c"] == pytest.approx(ALPHA_C, abs=1e-6)
+    assert facts["alpha_o"] == pytest.approx(ALPHA_O, abs=1e-6)
+    assert facts["compensator_form"] is True and facts["strict_feedforward"] is True
+    assert facts["D"] == pytest.approx(0.6340474, abs=1e-6) and facts["open_loop_bounded"] is False
+    with xr.open_dataset(path) as ds:
+        assert STATE_FEEDBACK_VARIABLES | OBSERVER_VARIABLES <= set(ds.data_vars)
+        assert ds.attrs["mu_o"] == 6.0 and ds.attrs["alpha_o"] == pytest.approx(ALPHA_O, abs=1e-6)
+        assert ds.attrs["mu_c"] == 3.0 and ds.attrs["alpha_c"] == pytest.approx(ALPHA_C, abs=1e-6)
+        assert ds.attrs["plant"] == EX2.read_text(encoding="utf-8")
+        z = ds["z"].values
+        np.testing.assert_allclose(z, np.linspace(0, 1, 41), atol=1e-15)
+        zz, ss = np.meshgrid(z, z, indexing="ij")
+        # dimensions and shapes: rows and columns as in the paper (K_bar: its n_- computed columns)
+        assert ds["P_bar"].dims == ("P_bar_row", "P_bar_col", "z", "zeta") and ds["P_bar"].shape[:2] == (2, 2)
+        assert ds["K_bar"].dims == ("K_bar_row", "K_bar_col", "z", "zeta") and ds["K_bar"].shape[:2] == (4, 2)
+        assert "columns 1..2" in ds["K_bar"].attrs["long_name"]
+        assert ds["N_bar"].shape == (2, 2, 41, 41) and ds["Q_bar"].shape == (2, 2, 41, 41)
+        for name in ("F0_bar", "A0_bar"):
+            assert ds[name].dims == (f"{name}_row", f"{name}_col", "zeta") and ds[name].shape == (2, 2, 41)
+        for name, rows in (("L_w", 2), ("L", 4), ("M_w", 2)):
+            assert ds[name].dims == (f"{name}_row", f"{name}_col", "z") and ds[name].shape == (rows, 2, 41)
+        assert ds["L_singular"].dims == ("L_singular_row", "L_singular_col") and ds["L_singular"].shape == (4, 2)
+        # domains: P_bar on zeta >= z, K_bar and Q_bar on zeta <= z, N_bar on the square
+        pb, kb, qb, nb = (ds[k].values for k in ("P_bar", "K_bar", "Q_bar", "N_bar"))
+        assert np.all(np.isnan(pb[..., ss < zz])) and np.all(np.isfinite(pb[..., ss >= zz]))
+        assert np.all(np.isnan(kb[..., ss > zz])) and np.all(np.isfinite(kb[..., ss <= zz]))
+        assert np.all(np.isnan(qb[..., ss > zz])) and np.all(np.isfinite(nb))
+        # Q_bar_ii is singular along the diagonal (the characteristic through (0, 0)); Q_bar_12 = Q_bar_21 = 0
+        assert np.all(np.isnan(qb[0, 0][ss == zz])) and np.all(np.isfinite(qb[0, 0][ss < zz]))
+        np.testing.assert_array_equal(qb[0, 1][ss <= zz], 0.0)
+        # F0_bar and A0_bar (columns 1..n_-) are strictly upper triangular
+        for name in ("F0_bar", "A0_bar"):
+            v = ds[name].values
+            np.testing.assert_array_equal(v[[0, 1, 1], [0, 0, 1]], 0.0)
+        # L_0 = H_2^1 = 0, L_1 = H_3^1 = I; L's z^(-1/2) part sits on the x_- rows' diagonal
+        np.testing.assert_array_equal(ds["L_0"].values, np.zeros((2, 2)))
+        np.testing.assert_array_equal(ds["L_1"].values, np.eye(2))
+        sing = ds["L_singular"].values
+        assert sing[0, 0] == pytest.approx(1.0293, abs=2e-3) and sing[1, 1] == pytest.approx(2.5677, abs=5e-3)
+        np.testing.assert_array_equal(sing[[0, 1, 2, 2, 3, 3], [1, 0, 0, 1, 0, 1]], 0.0)
+        L = ds["L"].values
+        assert np.isnan(L[0, 0, 0]) and np.isnan(L[1, 1, 0])  # the singular end point, where L_singular != 0
+        assert np.count_nonzero(np.isnan(L)) == 2
+        # L jumps where K-bar(., 0) does (the characteristic of x_3 from (0, 0) meets x_2's, the
+        # design's own step); the file names the jump so that a reader need not interpolate across it
+        np.testing.assert_allclose(ds["L"].attrs["breakpoints"], [0.3301270189], atol=1e-9)
+        assert "breakpoints" not in ds["L_w"].attrs
+        # P_bar(1, 1) = Y^T(1, 1) of the dual kernel, diagonal; M_w(1) = -P_bar(1, 1) Theta(1)
+        th1 = np.diag([2.0, 1.0])
+        np.testing.assert_allclose(ds["M_w"].values[..., -1], -pb[..., -1, -1] @ th1, atol=1e-10)
+
+
+def test_design_observer_alone(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "obs.nc"
+    code, stdout, err = run(["design", EX2, "--mu-o", "6", "--n", "30", "--out", out, "--json"], capsys)
+    assert code == 0, err
+    facts = json.loads(stdout)
+    assert facts["mu_c"] is None and facts["alpha_c"] is None
+    assert facts["mu_o"] == 6.0 and facts["alpha_o"] == pytest.approx(ALPHA_O, abs=1e-6)
+    with xr.open_dataset(out) as ds:
+        assert OBSERVER_VARIABLES <= set(ds.data_vars) and not (STATE_FEEDBACK_VARIABLES & set(ds.data_vars))
+        assert "mu_c" not in ds.attrs and "alpha_c" not in ds.attrs and ds.attrs["mu_o"] == 6.0
+    code, stdout, err = run(["design", EX2, "--mu-o", "6", "--n", "30", "--out", out], capsys)
+    assert code == 0 and "alpha_o = -8.3193" in stdout and "alpha_c" not in stdout
+    assert files(tmp_path) == ["obs.nc"]
+
+
+@pytest.mark.parametrize(
+    ("plant_args", "expected"),
+    [
+        (["--mu-o", "6"], ["strict feedforward form (Definition 2)", "G1_1 != 0", "G2_1 != 0", "G3_3 != 0"]),
+        (["--mu-c", "3", "--mu-o", "6"], ["strict feedforward form (Definition 2)", "G1_1 != 0"]),
+        ([], ["--mu-c", "--mu-o", "or both"]),
+        (["--mu-o", "nan"], ["--mu-o", "finite"]),
+        (["--mu-o", "-3"], ["alpha_o", ">= 0"]),
+    ],
+)
+def test_design_refusals(plant_args: list[str], expected: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    plant = EX2 if plant_args == ["--mu-o", "-3"] else EX1
+    code, out, err = run(["design", plant, *plant_args, "--n", "30", "--out", tmp_path / "d.nc"], capsys)
+    assert code == 2, err
+    assert out == "" and "Traceback" not in err
+    for piece in expected:
+        assert piece in err
+    assert files(tmp_path) == []
+
+
+def test_simulate_compensator_from_the_design_file(
+    both_designs: tuple[Path, dict[str, object]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """design --mu-c --mu-o -> DESIGN.nc -> simulate --mode compensator --design: Theorems 2 and 3."""
+    from backstepping.analysis import fit_rate
+
+    design, _ = both_designs
+    out = tmp_path / "comp.nc"
+    code, stdout, err = run(["simulate", EX2, "--mode", "compensator", "--design", design, "--t-end", "3", "--out", out,
+                             "--n-w", "24", "--n-x", "96", "--n-out", "151"], capsys)
+    assert code == 0, err
+    assert "alpha_c = -5.3193" in stdout and "alpha_o = -8.3193" in stdout and "estimation error" in stdout
+    r = read_results(out)
+    assert r.mode == "compensator"
+    assert r.attrs["mu_c"] == 3.0 and r.attrs["mu_o"] == 6.0
+    assert r.attrs["alpha_c"] == pytest.approx(ALPHA_C, abs=1e-6) and r.attrs["alpha_o"] == pytest.approx(ALPHA_O, abs=1e-6)
+    assert r.w_hat is not None and r.x_hat is not None and r.error_norm is not None
+    assert r.w_hat.shape == r.w.shape == (151, 2, 25) and r.x_hat.shape == r.x.shape == (151, 4, 97)
+    # the estimate starts at zero (its algebraic boundary nodes made consistent: w_hat(1) = L_1 y(0)
+    # + H_3[x_hat] with y(0) = sin(0) = 0), so the error starts at the plant's state
+    np.testing.assert_allclose(r.w_hat[0], 0.0, atol=1e-15)
+    np.testing.assert_array_equal(r.x_hat[0, :, 1:-1], 0.0)
+    assert r.error_norm[0] == pytest.approx(r.norm[0], rel=1e-12)
+    # error_norm is the norm of (w - w_hat, x - x_hat): at t = 0 that of the plant's initial state
+    assert r.norm[0] == pytest.approx(1.586, abs=5e-3)
+    # Theorem 2: the error decays at alpha_o (measured -8.298 on [1, 2] at these grids);
+    # Theorem 3: the closed loop at max(alpha_c, alpha_o) = alpha_c, fitted after the part that the
+    # error drives (relative weight exp((alpha_o - alpha_c) t)) has died out (measured -5.33 on [2, 3])
+    assert abs(fit_rate(r.t, r.error_norm, window=(1.0, 2.0)) - ALPHA_O) < 0.01 * abs(ALPHA_O)
+    assert abs(fit_rate(r.t, r.norm, window=(2.0, 3.0)) - ALPHA_C) < 0.01 * abs(ALPHA_C)
+    # the input is the state feedback on the estimates: the plant's actuated boundary condition
+    # x_-(1) = Q_- x_+(1) + G_3^2 w'(1) + u holds; here u is not zero and decays with the loop
+    assert np.max(np.abs(r.u[-1])) < 1e-4 * np.max(np.abs(r.u)) and np.max(np.abs(r.u)) > 0.1
+    assert files(tmp_path) == ["comp.nc"]
+
+
+def test_simulate_observer(both_designs: tuple[Path, dict[str, object]], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--mode observer with --mu-o and with --design: the error does not depend on u, so it is the
+    compensator's error; the plant runs in open loop with the input of --input."""
+    design, _ = both_designs
+    grids = ["--t-end", "1", "--n-w", "16", "--n-x", "64", "--n-out", "51"]
+    obs_mu, obs_file, comp = tmp_path / "o1.nc", tmp_path / "o2.nc", tmp_path / "c.nc"
+    code, stdout, err = run(["simulate", EX2, "--mode", "observer", "--mu-o", "6", "--n", "40", "--out", obs_mu,
+                             "--input", "sin(5*t)", "--input", "1", *grids], capsys)
+    assert code == 0, err
+    assert "alpha_o = -8.3193" in stdout and "alpha_c" not in stdout
+    code, _, err = run(["simulate", EX2, "--mode", "observer", "--design", design, "--out", obs_file,
+                        "--input", "sin(5*t)", "--input", "1", *grids], capsys)
+    assert code == 0, err
+    code, _, err = run(["simulate", EX2, "--mode", "compensator", "--design", design, "--out", comp, *grids], capsys)
+    assert code == 0, err
+    a, b, c = read_results(obs_mu), read_results(obs_file), read_results(comp)
+    assert a.mode == b.mode == "observer"
+    for r in (a, b):
+        assert r.attrs["mu_o"] == 6.0 and r.attrs["alpha_o"] == pytest.approx(ALPHA_O, abs=1e-6)
+        assert "mu_c" not in r.attrs and "alpha_c" not in r.attrs
+        np.testing.assert_allclose(r.u[:, 0], np.sin(5 * r.t), rtol=1e-12, atol=1e-14)
+        np.testing.assert_array_equal(r.u[:, 1], 1.0)
+        assert r.norm[-1] > 1e4  # example 2's open loop is not bounded
+    assert a.error_norm is not None and b.error_norm is not None and c.error_norm is not None
+    # the same error system (obse) in all three runs: exactly with the same gains, and to 0.3 %
+    # with gains designed here instead of read back from the file (L resampled on the design grid
+    # and rebuilt: its jump at the breakpoint, its sqrt-type ends; measured 0.12 %; interpolating
+    # across the jump instead gave 1.2 %)
+    np.testing.assert_allclose(b.error_norm, c.error_norm, rtol=1e-10)
+    np.testing.assert_allclose(a.error_norm, b.error_norm, rtol=3e-3)
+    assert a.error_norm[-1] < 1e-3 * a.error_norm[0]
+    with xr.open_dataset(obs_mu) as ds:
+        assert ds["w_hat"].dims == ("t", "i", "z_w") and ds["x_hat"].dims == ("t", "j", "z_x")
+        assert ds["error_norm"].dims == ("t",)
+        e = np.concatenate([(ds["w"] - ds["w_hat"]).values.reshape(51, -1), (ds["x"] - ds["x_hat"]).values.reshape(51, -1)], axis=1)
+        assert np.all(np.isfinite(e))
+    assert files(tmp_path) == ["c.nc", "o1.nc", "o2.nc"]
+
+
+def test_simulate_compensator_with_mu_c_and_mu_o(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, fig = tmp_path / "c.nc", tmp_path / "c.png"
+    code, stdout, err = run(["simulate", EX2, "--mode", "compensator", "--mu-c", "3", "--mu-o", "6", "--n", "40",
+                             "--t-end", "0.5", "--out", out, "--plot", fig, *FAST], capsys)
+    assert code == 0, err
+    r = read_results(out)
+    assert r.mode == "compensator" and r.attrs["mu_c"] == 3.0 and r.attrs["mu_o"] == 6.0
+    assert r.attrs["alpha_c"] == pytest.approx(ALPHA_C, abs=1e-6) and r.attrs["alpha_o"] == pytest.approx(ALPHA_O, abs=1e-6)
+    assert fig.read_bytes()[:4] == b"\x89PNG"
+    assert files(tmp_path) == ["c.nc", "c.png"]
+
+
+def test_simulate_state_feedback_records_mu_c_and_alpha_c(
+    both_designs: tuple[Path, dict[str, object]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    design, _ = both_designs
+    out = tmp_path / "sf.nc"
+    code, _, err = run(["simulate", EX2, "--mode", "state-feedback", "--design", design, "--t-end", "0.2", "--out", out, *FAST], capsys)
+    assert code == 0, err
+    r = read_results(out)
+    assert r.attrs["mu_c"] == 3.0 and r.attrs["alpha_c"] == pytest.approx(ALPHA_C, abs=1e-6)
+    assert "mu_o" not in r.attrs and "alpha_o" not in r.attrs and r.w_hat is None and r.error_norm is None
+
+
+@pytest.mark.parametrize(
+    ("plant", "extra", "expected"),
+    [
+        # example 1 is not in strict feedforward form (G_1, G_2, G_3^3 couple w into x)
+        (EX1, ["--mode", "observer", "--mu-o", "6"],
+         ["paper-example-1.toml", "--mode observer", "strict feedforward form (Definition 2)",
+          "G1_1 != 0", "G1_3 != 0", "G1_4 != 0", "G2_1 != 0", "G3_3 != 0"]),
+        (EX1, ["--mode", "compensator", "--mu-c", "3", "--mu-o", "6"],
+         ["--mode compensator", "Assumption 3", "G1_1 != 0", "G3_3 != 0"]),
+        (EX2, ["--mode", "compensator", "--mu-c", "3"], ["--mu-o", "the compensator needs both designs", "--design DESIGN.nc"]),
+        (EX2, ["--mode", "compensator", "--mu-o", "6"], ["--mu-c", "--design DESIGN.nc or --mu-c MU and --mu-o MU"]),
+        (EX2, ["--mode", "observer"], ["--mu-o", "the observer needs --design DESIGN.nc or --mu-o MU"]),
+        (EX2, ["--mode", "compensator", "--mu-c", "3", "--mu-o", "6", "--input", "1"], ["--input", "the compensator sets u"]),
+        (EX2, ["--mode", "observer", "--design", "missing.nc"], ["--design", "missing.nc: no such file"]),
+        (EX2, ["--mode", "observer", "--design", "d.nc", "--mu-o", "6"], ["--design", "not both"]),
+    ],
+)
+def test_simulate_observer_modes_refuse(
+    plant: Path, extra: list[str], expected: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run(["simulate", plant, "--t-end", "0.2", "--out", tmp_path / "r.nc", *FAST, *extra], capsys)
+    assert code == 2, err
+    assert out == "" and "Traceback" not in err
+    for piece in expected:
+        assert piece in err
+    assert files(tmp_path) == []
+
+
+def test_simulate_compensator_refuses_a_design_file_without_the_observer(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    z = np.linspace(0, 1, 21)
+    design = tmp_path / "sf.nc"
+    write_design(design, z=z, variables={
+        "k_w": DesignVariable(values=np.zeros((2, 2, 21)), args=("zeta",)),
+        "k_x": DesignVariable(values=np.zeros((2, 4, 21)), args=("zeta",)),
+    }, attrs={"mu_c": 3.0, "plant": "text"})
+    code, _, err = run(["simulate", EX2, "--mode", "compensator", "--design", design, "--t-end", "0.2",
+                        "--out", tmp_path / "r.nc", *FAST], capsys)
+    assert code == 2 and "has no L_w" in err and "--mu-o" in err
+    code, _, err = run(["simulate", EX1, "--mode", "state-feedback", "--design", design, "--t-end", "0.2",
+                        "--out", tmp_path / "r.nc", *FAST], capsys)
+    assert code == 0, err  # the state feedback needs only k_w, k_x
+    (tmp_path / "r.nc").unlink()
+    bad = tmp_path / "bad.nc"
+    bad.write_bytes(b"not netcdf")
+    code, _, err = run(["simulate", EX2, "--mode", "observer", "--design", bad, "--t-end", "0.2",
+                        "--out", tmp_path / "r.nc", *FAST], capsys)
+    assert code == 2 and "not a design file" in err
+    assert files(tmp_path) == ["bad.nc", "sf.nc"]
+
+
+@pytest.mark.parametrize("failure", ["diverged", "simulator"])
+def test_observer_failures_write_nothing(
+    failure: str, both_designs: tuple[Path, dict[str, object]], tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    import backstepping.simulate as sim
+
+    design, _ = both_designs
+    if failure == "diverged":
+        def diverged(*args: object, **kwargs: object) -> object:
+            res = _fake_result(observer=True)
+            res.mode = "compensator"
+            res.x_hat = res.x_hat.copy()
+            res.x_hat[2, 0, 3] = np.inf
+            return res
+
+        monkeypatch.setattr(sim, "simulate_compensator", diverged)
+        message = "diverged: x_hat is not finite at t = 0.5"
+    else:
+        def boom(*args: object, **kwargs: object) -> object:
+            raise RuntimeError("observer blew up")
+
+        monkeypatch.setattr(sim, "simulate_compensator", boom)
+        message = "observer blew up"
+    code, out, err = run(["simulate", EX2, "--mode", "compensator", "--design", design, "--t-end", "0.2",
+                          "--out", tmp_path / "r.nc", "--plot", tmp_path / "r.png", *FAST], capsys)
+    assert code == 1 and out == "" and message in err
+    assert files(tmp_path) == []
+
+
+def test_piecewise_sqrt_gain_rebuilds_jumps_and_sqrt_ends() -> None:
+    """The bounded part of L from its grid samples: exact for c0 + c1 (z - a)^(1/2) + c2 (z - a)
+    pieces in their first cells, the jump restored at the breakpoint (not interpolated across)."""
+    from backstepping.design.export import gain_jumps, piecewise_sqrt_gain
+
+    b = 0.43
+
+    def f(x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        left = 1.0 + 2.0 * np.sqrt(x) + 3.0 * x
+        right = -1.0 + 0.5 * np.sqrt(np.clip(x - b, 0, None)) - (x - b)
+        return np.where(x <= b, left, right)[:, None, None] * np.array([[1.0, -2.0]])[None]
+
+    z = np.linspace(0.0, 1.0, 21)
+    samples = f(z)
+    samples[0, 0, 0] = np.nan  # a singular end point: the value is rebuilt
+    g = piecewise_sqrt_gain(z, samples, breakpoints=(b,))
+    assert gain_jumps(g) == (b,)
+    np.testing.assert_allclose(g(np.array([0.0])), f(np.array([0.0])), atol=1e-12)
+    # the first cell of each piece: graded abscissae a + (z_first - a) 2^-j carrying the exact fit
+    for lo, hi in ((0.0, z[1]), (b, z[9])):
+        nodes = g.zeta[(g.zeta > lo + 1e-9) & (g.zeta < hi)]
+        assert nodes.size == 12
+        np.testing.assert_allclose(g(nodes), f(nodes), atol=1e-10)
+        x = np.linspace(lo + 1e-12, hi, 50)
+        np.testing.assert_allclose(g(x), f(x), atol=2e-2)  # P1 between them (the widest gap: [h/2, h])
+    # both limits at the jump: the right one exact (fitted), the left one extrapolated linearly
+    right = g(np.array([np.nextafter(b, 2.0)]))[0]
+    np.testing.assert_allclose(right, f(np.array([b + 1e-15]))[0], atol=1e-9)
+    assert abs(g(np.array([b]))[0, 0, 0] - f(np.array([b]))[0, 0, 0]) < 5e-3
+    # elsewhere the P1 interpolant of the samples
+    np.testing.assert_allclose(g(z[2:8]), samples[2:8], atol=1e-12)
+    # no breakpoints, smooth samples: the P1 interpolant away from the first cell
+    smooth = np.sin(3 * z)[:, None, None] * np.ones((1, 1, 1))
+    g = piecewise_sqrt_gain(z, smooth)
+    x = np.linspace(z[1], 1.0, 101)
+    np.testing.assert_allclose(g(x), np.interp(x, z, smooth[:, 0, 0])[:, None, None], atol=1e-12)
+    assert gain_jumps(g) == ()
+
+
+def test_design_variable_breakpoints_round_trip(tmp_path: Path) -> None:
+    z = np.linspace(0.0, 1.0, 11)
+    var = DesignVariable(values=np.ones((1, 2, 11)), args=("z",), breakpoints=(0.25, 0.5))
+    write_design(tmp_path / "d.nc", z=z, variables={"L": var, "L_0": DesignVariable(values=np.eye(2))}, attrs={})
+    back = read_design(tmp_path / "d.nc")
+    assert back.variables["L"].breakpoints == (0.25, 0.5) and back.variables["L_0"].breakpoints == ()
+    with pytest.raises(ValueError, match="increasing"):
+        DesignVariable(values=np.ones((1, 1, 11)), args=("z",), breakpoints=(0.5, 0.25))
+    with pytest.raises(ValueError, match="one argument"):
+        DesignVariable(values=np.ones((1, 1)), breakpoints=(0.5,))

@@ -3,8 +3,14 @@
 Commands::
 
     backstepping check PLANT.toml [--json]
-    backstepping simulate PLANT.toml --mode open-loop --t-end T --out RUN.nc
-                          [--input EXPR ...] [--plot FIG.png] [--n-w N] [--n-x N] [--dt DT]
+    backstepping design PLANT.toml [--mu-c MU] [--mu-o MU] --out DESIGN.nc [--n N] [--json]
+    backstepping simulate PLANT.toml --mode MODE --t-end T --out RUN.nc
+                          [--design DESIGN.nc | --mu-c MU --mu-o MU] [--input EXPR ...]
+                          [--plot FIG.png] [--n-w N] [--n-x N] [--dt DT] [--n-out N] [--n N]
+    backstepping paper [--out DIR]
+
+MODE is ``open-loop``, ``state-feedback`` (sff1), (sfb2), ``observer`` (obs) or ``compensator``
+(Section V).
 
 Exit status: 0 done, 2 bad input (the message on stderr says what and where), 1 anything else.
 Nothing is written where a command fails: every output file appears whole or not at all.
@@ -35,7 +41,15 @@ __all__ = ["main", "build_parser", "MODES", "UsageError", "check_facts"]
 
 #: The simulation modes ``simulate --mode`` accepts (one place: add a mode here and in
 #: :func:`_simulate`).
-MODES: tuple[str, ...] = ("open-loop", "state-feedback")
+MODES: tuple[str, ...] = ("open-loop", "state-feedback", "observer", "compensator")
+
+#: Which design each mode needs: (state feedback, observer).
+_MODE_NEEDS: dict[str, tuple[bool, bool]] = {
+    "open-loop": (False, False),
+    "state-feedback": (True, False),
+    "observer": (False, True),
+    "compensator": (True, True),
+}
 
 #: Exit statuses of the contract.
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
@@ -268,6 +282,10 @@ def _validate_simulate_options(args: argparse.Namespace) -> None:
     _at_least("--n-w", args.n_w, 1)
     _at_least("--n-x", args.n_x, 1)
     _at_least("--n-out", args.n_out, 2)
+    _at_least("--n", args.n, 20)
+    for option, value in (("--mu-c", args.mu_c), ("--mu-o", args.mu_o)):
+        if value is not None and not math.isfinite(value):
+            raise UsageError(option, f"must be a finite number, is {value!r}")
     if args.dt is not None and args.dt > args.t_end:
         raise UsageError("--dt", f"{args.dt:g} is longer than --t-end {args.t_end:g}")
     out = Path(args.out)
@@ -311,7 +329,9 @@ def _simulation_options(args: argparse.Namespace) -> Any:
 
 def _check_finite(result: Any) -> None:
     """A run whose state is not finite failed: nothing of it is written."""
-    for name in ("w", "x", "u", "y", "norm"):
+    names = ["w", "x", "u", "y", "norm"]
+    names += [k for k in ("w_hat", "x_hat", "error_norm") if getattr(result, k, None) is not None]
+    for name in names:
         values = np.asarray(getattr(result, name), dtype=float)
         if not np.all(np.isfinite(values)):
             bad = np.argwhere(~np.isfinite(values.reshape(values.shape[0], -1)))[0, 0]
@@ -321,11 +341,16 @@ def _check_finite(result: Any) -> None:
             )
 
 
-def _write_run(result: Any, *, plant: Plant, out: Path, plot: Path | None) -> None:
-    """Write the results file (and the figure) so that either every file appears or none."""
+def _write_run(
+    result: Any, *, plant: Plant, out: Path, plot: Path | None, attrs: dict[str, float | None] | None = None
+) -> None:
+    """Write the results file (and the figure) so that either every file appears or none.
+
+    ``attrs``: the design parameters and predicted rates ``mu_c``, ``mu_o``, ``alpha_c``,
+    ``alpha_o`` that apply to the run (None or missing: left out)."""
     from .results import ENGINE, results_dataset, write_atomically
 
-    dataset = results_dataset(result, plant=plant)
+    dataset = results_dataset(result, plant=plant, **(attrs or {}))
     figure: bytes | None = None
     if plot is not None:
         from .plotting import render_simulation
@@ -346,101 +371,269 @@ def _write_run(result: Any, *, plant: Plant, out: Path, plot: Path | None) -> No
     write_atomically(out, write)
 
 
-def _state_feedback_gains(args: argparse.Namespace, plant: Plant, progress: _Progress) -> tuple[Any, Any]:
-    """The gains of the state feedback: from --design, or designed here with --mu-c."""
-    from .design.state_feedback import require_strict_feedback
+@dataclass
+class _Gains:
+    """What a closed-loop or observer mode runs with: the gains and the attributes of the run."""
 
-    require_strict_feedback(plant)
-    if args.design is not None:
+    k_w: Any = None
+    k_x: Any = None
+    observer: Any = None  # ObserverGains
+    attrs: dict[str, float | None] | None = None
+
+
+def _attr(attrs: Any, key: str) -> float | None:
+    value = attrs.get(key)
+    return float(value) if value is not None else None
+
+
+def _read_design_file(path: str) -> Any:
+    """The design file of ``--design`` (a missing or unreadable file is bad input)."""
+    from .results import read_design
+
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError("--design", f"{path}: no such file")
+    try:
+        return read_design(p)
+    except Exception as exc:  # noqa: BLE001 - whatever the NetCDF reader raises
+        raise UsageError("--design", f"{path}: not a design file ({type(exc).__name__}: {exc})") from None
+
+
+def _gains_from_file(args: argparse.Namespace, plant: Plant, *, feedback: bool, observer: bool) -> _Gains:
+    """The gains the mode needs from the design file of ``--design``."""
+    d = _read_design_file(args.design)
+    from .results import plant_text
+
+    stored = d.attrs.get("plant")
+    if stored is not None and str(stored) != plant_text(plant):
+        sys.stderr.write(
+            f"{PROG}: warning: {args.design} was designed for another plant file than {args.plant} "
+            "(its stored plant text differs)\n"
+        )
+    g = _Gains(attrs={})
+    m, n = plant.n_minus, plant.n
+    if feedback:
         from .design.export import gains_from_design
-        from .results import read_design
 
-        d = read_design(Path(args.design))
         for name in ("k_w", "k_x"):
             if name not in d.variables:
-                raise UsageError("--design", f"{args.design} has no {name} (a design of the state feedback)")
-        sing = d.variables["k_x_singular"].values if "k_x_singular" in d.variables else None
-        return gains_from_design(d.z, d.variables["k_w"].values, d.variables["k_x"].values, sing)
-    if args.mu_c is None:
-        raise UsageError("--mu-c", "the state feedback needs --design DESIGN.nc or --mu-c MU")
-    from .design.state_feedback import design_state_feedback
+                raise UsageError("--design", f"{args.design} has no {name} (a design of the state feedback, --mu-c)")
+        if d["k_x"].shape[:2] != (m, n):
+            raise UsageError("--design", f"{args.design}: k_x is {d['k_x'].shape[0]} x {d['k_x'].shape[1]}, "
+                             f"the plant needs n_- x n = {m} x {n} (a design of another plant)")
+        sing = d["k_x_singular"] if "k_x_singular" in d.variables else None
+        g.k_w, g.k_x = gains_from_design(d.z, d["k_w"], d["k_x"], sing)
+        g.attrs.update(mu_c=_attr(d.attrs, "mu_c"), alpha_c=_attr(d.attrs, "alpha_c"))
+    if observer:
+        from .design.export import OBSERVER_GAIN_VARIABLES, observer_gains_from_file
 
-    progress.stage("designing the state feedback")
-    design = design_state_feedback(plant, mu_c=args.mu_c)
+        for name in OBSERVER_GAIN_VARIABLES:
+            if name not in d.variables:
+                raise UsageError("--design", f"{args.design} has no {name} (a design of the observer, --mu-o)")
+        if d["L"].shape[:2] != (n, m):
+            raise UsageError("--design", f"{args.design}: L is {d['L'].shape[0]} x {d['L'].shape[1]}, "
+                             f"the plant needs n x n_- = {n} x {m} (a design of another plant)")
+        try:
+            g.observer = observer_gains_from_file(d)
+        except ValueError as exc:
+            raise UsageError("--design", f"{args.design}: {exc}") from None
+        g.attrs.update(mu_o=_attr(d.attrs, "mu_o"), alpha_o=_attr(d.attrs, "alpha_o"))
+    return g
+
+
+def _mode_gains(args: argparse.Namespace, plant: Plant, progress: _Progress) -> _Gains:
+    """The gains of the mode: from ``--design``, or designed here with ``--mu-c`` / ``--mu-o``."""
+    feedback, observer = _MODE_NEEDS[args.mode]
+    if not (feedback or observer):
+        return _Gains()
+    if args.design is not None:
+        return _gains_from_file(args, plant, feedback=feedback, observer=observer)
+    missing = [opt for opt, need, value in (("--mu-c", feedback, args.mu_c), ("--mu-o", observer, args.mu_o))
+               if need and value is None]
+    if missing:
+        what = {"state-feedback": "the state feedback needs", "observer": "the observer needs",
+                "compensator": "the compensator needs both designs:"}[args.mode]
+        wanted = " and ".join(f"{opt} MU" for opt in ("--mu-c", "--mu-o")
+                              if (opt == "--mu-c" and feedback) or (opt == "--mu-o" and observer))
+        raise UsageError(missing[0], f"{what} --design DESIGN.nc or {wanted}")
+    g = _Gains(attrs={})
+    if feedback:
+        from .design.state_feedback import design_state_feedback
+
+        progress.stage("designing the state feedback")
+        design = design_state_feedback(plant, mu_c=args.mu_c, n=args.n)
+        g.k_w, g.k_x = design.k_w, design.k_x
+        g.attrs.update(mu_c=float(args.mu_c), alpha_c=float(design.alpha_c))
+    if observer:
+        from .design.observer import design_observer
+
+        progress.stage("designing the observer")
+        obs = design_observer(plant, mu_o=args.mu_o, n=args.n)
+        g.observer = obs.gains
+        g.attrs.update(mu_o=float(obs.mu_o), alpha_o=float(obs.alpha_o))
     progress.stage("simulating")
-    return design.k_w, design.k_x
+    return g
+
+
+def _refuse_options_of_other_modes(args: argparse.Namespace) -> None:
+    """Options that do not apply to the mode are bad input, not silently ignored."""
+    feedback, observer = _MODE_NEEDS[args.mode]
+    if args.input and feedback:
+        setter = "the compensator" if observer else "the state feedback"
+        raise UsageError("--input", f"is for the modes open-loop and observer; in mode {args.mode} {setter} sets u")
+    if args.design is not None and not (feedback or observer):
+        raise UsageError("--design", f"mode {args.mode} uses no design")
+    if args.mu_c is not None and not feedback:
+        raise UsageError("--mu-c", f"mode {args.mode} uses no state feedback (the modes state-feedback, compensator do)")
+    if args.mu_o is not None and not observer:
+        raise UsageError("--mu-o", f"mode {args.mode} uses no observer (the modes observer, compensator do)")
+    if args.design is not None and (args.mu_c is not None or args.mu_o is not None):
+        raise UsageError("--design", "give either --design DESIGN.nc or --mu-c/--mu-o, not both")
+
+
+def _require_form(mode: str, plant: Plant, *, path: str) -> None:
+    """Refuse a plant outside the form ``mode`` needs: a PlantError naming the plant file, the mode
+    and the failing conditions (Definition 1, Definition 2, Assumption 3)."""
+    from .design.state_feedback import require_strict_feedback
+    from .simulate.observer import require_compensator_form, require_strict_feedforward
+
+    check = {
+        "state-feedback": require_strict_feedback,
+        "observer": require_strict_feedforward,
+        "compensator": require_compensator_form,
+    }.get(mode)
+    if check is None:
+        return
+    try:
+        check(plant)
+    except PlantError as exc:
+        raise PlantError(f"{path}: --mode {mode}: {exc}", key=exc.key) from None
 
 
 def _simulate(args: argparse.Namespace, out: TextIO) -> int:
     if args.mode not in MODES:  # pragma: no cover - argparse enforces the choices
         raise UsageError("--mode", f"unknown mode {args.mode!r}")
     _validate_simulate_options(args)
+    _refuse_options_of_other_modes(args)
     plant = load_plant(args.plant)
+    _require_form(args.mode, plant, path=str(args.plant))
     u = parse_inputs(args.input, n_minus=plant.n_minus, t_end=args.t_end)
-    from .simulate import simulate_open_loop, simulate_state_feedback
+    from . import simulate as sim
 
     options = _simulation_options(args)
     started = time.perf_counter()
     with _Progress(f"simulate ({args.mode})") as progress:
+        g = _mode_gains(args, plant, progress)
         if args.mode == "state-feedback":
-            if args.input:
-                raise UsageError("--input", "is for the open loop; the state feedback sets u")
-            k_w, k_x = _state_feedback_gains(args, plant, progress)
-            result = simulate_state_feedback(plant, k_w=k_w, k_x=k_x, t_end=args.t_end, options=options, progress=progress)
+            result = sim.simulate_state_feedback(
+                plant, k_w=g.k_w, k_x=g.k_x, t_end=args.t_end, options=options, progress=progress
+            )
+        elif args.mode == "observer":
+            result = sim.simulate_observer(
+                plant, gains=g.observer, t_end=args.t_end, options=options, u=u, progress=progress
+            )
+        elif args.mode == "compensator":
+            result = sim.simulate_compensator(
+                plant, gains=g.observer, k_w=g.k_w, k_x=g.k_x, t_end=args.t_end, options=options, progress=progress
+            )
         else:
-            result = simulate_open_loop(plant, t_end=args.t_end, u=u, options=options, progress=progress)
+            result = sim.simulate_open_loop(plant, t_end=args.t_end, u=u, options=options, progress=progress)
         progress(1.0)
         _check_finite(result)
         progress.stage("writing")
         plot = Path(args.plot) if args.plot is not None else None
-        _write_run(result, plant=plant, out=Path(args.out), plot=plot)
+        _write_run(result, plant=plant, out=Path(args.out), plot=plot, attrs=g.attrs)
     elapsed = time.perf_counter() - started
     norm = np.asarray(result.norm, dtype=float)
     written = f"{args.out}" + (f" and {args.plot}" if args.plot is not None else "")
+    error = ""
+    if getattr(result, "error_norm", None) is not None:
+        e = np.asarray(result.error_norm, dtype=float)
+        error = f", estimation error {e[0]:.4g} -> {e[-1]:.4g}"
+    rates = "".join(
+        f", {k} = {v:.4f}" for k, v in (g.attrs or {}).items() if k.startswith("alpha") and v is not None
+    )
     out.write(
         f"simulated {args.mode} to t = {args.t_end:g} ({len(result.t)} time points, {elapsed:.1f} s): "
-        f"norm {norm[0]:.4g} -> {norm[-1]:.4g}; wrote {written}\n"
+        f"norm {norm[0]:.4g} -> {norm[-1]:.4g}{error}{rates}; wrote {written}\n"
     )
     return EXIT_OK
 
 
 # --------------------------------------------------------------------------------- design
 def _design(args: argparse.Namespace, out: TextIO) -> int:
-    plant = load_plant(args.plant)
-    if args.mu_o is not None:
-        raise NotImplementedError("the observer design (--mu-o) is not available yet")
+    if args.mu_c is None and args.mu_o is None:
+        raise UsageError("--mu-c/--mu-o", "give --mu-c MU (the state feedback), --mu-o MU (the observer) or both")
     if args.n < 20:
         raise UsageError("--n", f"must be at least 20, got {args.n}")
-    from .design.export import state_feedback_variables
-    from .design.state_feedback import design_state_feedback
+    for option, value in (("--mu-c", args.mu_c), ("--mu-o", args.mu_o)):
+        if value is not None and not math.isfinite(value):
+            raise UsageError(option, f"must be a finite number, is {value!r}")
+    target = Path(args.out)
+    if target.exists() and target.is_dir():
+        raise UsageError("--out", f"{target} is a directory")
+    if Path(args.plant).resolve() == target.resolve():
+        raise UsageError("--out", "would overwrite the plant file")
+    plant = load_plant(args.plant)
+    # refuse a plant outside the forms first (before any lengthy work), naming the condition
+    if args.mu_c is not None:
+        from .design.state_feedback import require_strict_feedback
+
+        require_strict_feedback(plant)
+    if args.mu_o is not None:
+        from .design.observer import require_strict_feedforward
+
+        require_strict_feedforward(plant)
     from .results import plant_text, write_design
 
+    variables: dict[str, Any] = {}
+    attrs: dict[str, Any] = {"mode": "design"}
+    grid: np.ndarray | None = None
+    facts_design: dict[str, Any] = {"mu_c": None, "alpha_c": None, "mu_o": None, "alpha_o": None}
+    summary: list[str] = []
     with _Progress("design", fractions=False) as progress:
-        progress.stage("state feedback: (app:k1), (Ke:fs), (app:k2), gains")
-        design = design_state_feedback(plant, mu_c=args.mu_c, n=args.n, inverse_hyperbolic=True)
-        kernels = design.kernels
+        if args.mu_c is not None:
+            from .design.export import state_feedback_variables
+            from .design.state_feedback import design_state_feedback
+
+            progress.stage("state feedback: (app:k1), (Ke:fs), (app:k2), gains")
+            design = design_state_feedback(plant, mu_c=args.mu_c, n=args.n, inverse_hyperbolic=True)
+            kernels = design.kernels
+            variables.update(state_feedback_variables(design))
+            grid = kernels.grid
+            facts_design.update(mu_c=float(kernels.mu_c), alpha_c=float(kernels.alpha_c))
+            summary.append(
+                f"mu_c = {kernels.mu_c:g}, predicted decay rate alpha_c = {kernels.alpha_c:.4f} "
+                f"(mu_max = {kernels.mu_max:.4f})"
+            )
+        if args.mu_o is not None:
+            from .design.export import observer_variables
+            from .design.observer import design_observer
+
+            progress.stage("observer: (app:k1o), (Ke:fso), (app:k2o), gains")
+            obs = design_observer(plant, mu_o=args.mu_o, n=args.n)
+            variables.update(observer_variables(obs))
+            z = np.asarray(obs.kernels.grid, dtype=float)
+            if grid is not None and not np.array_equal(z, grid):  # pragma: no cover - both are linspace(0, 1, n + 1)
+                raise RuntimeError("the state feedback and the observer were designed on different grids")
+            grid = z
+            facts_design.update(mu_o=float(obs.mu_o), alpha_o=float(obs.alpha_o))
+            summary.append(
+                f"mu_o = {obs.mu_o:g}, predicted decay rate alpha_o = {obs.alpha_o:.4f} "
+                f"(mu_max = {obs.kernels.mu_max:.4f})"
+            )
+        progress.stage("open-loop facts")
+        facts = check_facts(plant)
         progress.stage("writing")
-        attrs = {"mode": "design", "mu_c": kernels.mu_c, "alpha_c": kernels.alpha_c, "plant": plant_text(plant)}
-        write_design(Path(args.out), z=kernels.grid, variables=state_feedback_variables(design), attrs=attrs)
-    facts = {
-        "n_minus": plant.n_minus,
-        "n_plus": plant.n_plus,
-        "strict_feedback": True,
-        "D_minus": plant.D_minus,
-        "D_plus": plant.D_plus,
-        "D": plant.D,
-        "mu_c": kernels.mu_c,
-        "alpha_c": kernels.alpha_c,
-        "mu_o": None,
-        "alpha_o": None,
-    }
+        attrs.update({k: v for k, v in facts_design.items() if v is not None})
+        attrs["plant"] = plant_text(plant)
+        assert grid is not None
+        write_design(target, z=grid, variables=variables, attrs=attrs)
+    facts.update(facts_design)
     if args.json:
         out.write(json.dumps(facts, allow_nan=False) + "\n")
     else:
-        out.write(
-            f"designed {args.plant}: mu_c = {kernels.mu_c:g}, predicted decay rate alpha_c = {kernels.alpha_c:.4f} "
-            f"(mu_max = {kernels.mu_max:.4f}); wrote {args.out}\n"
-        )
+        out.write(f"designed {args.plant}: " + "; ".join(summary) + f"; wrote {args.out}\n")
     return EXIT_OK
 
 
@@ -483,7 +676,14 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulate the plant and write the results file (NetCDF).",
     )
     simulate.add_argument("plant", metavar="PLANT.toml", help="the plant file")
-    simulate.add_argument("--mode", required=True, choices=MODES, help="what to simulate")
+    simulate.add_argument(
+        "--mode",
+        required=True,
+        choices=MODES,
+        help="open-loop (u from --input), state-feedback (sff1), (sfb2), observer (open loop with the observer "
+        "(obs) on y and u; strict feedforward form) or compensator (the state feedback on the estimates; "
+        "Assumption 3)",
+    )
     simulate.add_argument("--t-end", required=True, type=float, metavar="T", help="final time")
     simulate.add_argument("--out", required=True, metavar="RUN.nc", help="the results file to write")
     simulate.add_argument(
@@ -498,20 +698,33 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--n-x", type=int, metavar="N", help="cells of the hyperbolic grid")
     simulate.add_argument("--dt", type=float, metavar="DT", help="time step")
     simulate.add_argument("--n-out", type=int, metavar="N", help="number of stored time points")
-    simulate.add_argument("--design", metavar="DESIGN.nc", help="gains from a design file (mode state-feedback)")
-    simulate.add_argument("--mu-c", type=float, metavar="MU", help="design the state feedback with this mu_c")
-    simulate.add_argument("--mu-o", type=float, metavar="MU", help="design the observer with this mu_o")
+    simulate.add_argument(
+        "--design",
+        metavar="DESIGN.nc",
+        help="gains from a design file (modes state-feedback, observer, compensator; the compensator needs "
+        "a file with both designs)",
+    )
+    simulate.add_argument(
+        "--mu-c", type=float, metavar="MU", help="design the state feedback here with this mu_c (modes state-feedback, compensator)"
+    )
+    simulate.add_argument(
+        "--mu-o", type=float, metavar="MU", help="design the observer here with this mu_o (modes observer, compensator)"
+    )
+    simulate.add_argument(
+        "--n", type=int, default=200, metavar="N",
+        help="cells of the kernel grids of a design made here with --mu-c/--mu-o (default 200)",
+    )
     simulate.set_defaults(handler=_simulate)
 
     design = sub.add_parser(
         "design",
-        help="compute the kernels and gains of the state feedback (and observer) and write the design file",
-        description="Compute every kernel and gain of the state feedback (--mu-c) and of the observer (--mu-o); "
-        "print the predicted decay rates.",
+        help="compute the kernels and gains of the state feedback and/or the observer and write the design file",
+        description="Compute every kernel and gain of the state feedback (--mu-c) and of the observer (--mu-o), "
+        "one or both; print the predicted decay rates alpha_c, alpha_o of Theorems 1 and 2.",
     )
     design.add_argument("plant", metavar="PLANT.toml", help="the plant file")
-    design.add_argument("--mu-c", required=True, type=float, metavar="MU", help="the controller design parameter mu_c")
-    design.add_argument("--mu-o", type=float, metavar="MU", help="the observer design parameter mu_o")
+    design.add_argument("--mu-c", type=float, metavar="MU", help="the controller design parameter mu_c (Theorem 1)")
+    design.add_argument("--mu-o", type=float, metavar="MU", help="the observer design parameter mu_o (Theorem 2)")
     design.add_argument("--out", required=True, metavar="DESIGN.nc", help="the design file to write")
     design.add_argument("--n", type=int, default=200, metavar="N", help="cells of the kernel grids (default 200)")
     design.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")

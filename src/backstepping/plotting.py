@@ -8,6 +8,8 @@ leaves pyplot's global state alone.
 from __future__ import annotations
 
 import io
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -20,7 +22,15 @@ if TYPE_CHECKING:  # pragma: no cover
 
     from .results import SimulationData
 
-__all__ = ["figure_simulation", "render_simulation", "plot_simulation", "supported_formats"]
+__all__ = [
+    "figure_simulation",
+    "render_simulation",
+    "plot_simulation",
+    "plot_norms_against_rates",
+    "NormCurve",
+    "plot_norm_panels",
+    "supported_formats",
+]
 
 
 def supported_formats() -> frozenset[str]:
@@ -164,6 +174,70 @@ def plot_norms_against_rates(
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", dpi=120)
+    data = buf.getvalue()
+    atomic_write(Path(path), lambda p: p.write_bytes(data))
+
+
+@dataclass(frozen=True, kw_only=True)
+class NormCurve:
+    """One norm over time for :func:`plot_norm_panels`, with its predicted decay rate.
+
+    The dashed reference line is ``norm(anchor) exp(rate (t - anchor))`` (through the curve at
+    t = ``anchor``, for example the start of the window a rate is fitted on); ``fitted`` (a rate
+    fitted on ``window``) is shown in the legend and the window is shaded; ``style`` is the
+    curve's matplotlib line style."""
+
+    t: np.ndarray
+    norm: np.ndarray
+    label: str
+    rate: float | None = None
+    rate_label: str = "predicted rate"
+    anchor: float = 0.0
+    fitted: float | None = None
+    window: tuple[float, float] | None = None
+    style: str = "-"
+
+
+def plot_norm_panels(
+    panels: Sequence[tuple[str, Sequence[NormCurve]]],
+    path: str | Path,
+    *,
+    title: str | None = None,
+) -> None:
+    """Side-by-side panels of norms on a log scale against their predicted rates (the counterpart
+    of the paper's Fig. 5: observer error, left; compensator closed loop, right); written
+    atomically, the format from the suffix of ``path``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from .io import atomic_write
+
+    fig = Figure(figsize=(5.6 * len(panels), 4.2))
+    FigureCanvasAgg(fig)
+    for k, (panel_title, curves) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), k + 1)
+        for c in curves:
+            t = np.asarray(c.t, dtype=float)
+            norm = np.asarray(c.norm, dtype=float)
+            ok = np.isfinite(norm) & (norm > 0)
+            label = c.label if c.fitted is None else f"{c.label} (fitted rate {c.fitted:.3f})"
+            line = ax.semilogy(t[ok], norm[ok], c.style, label=label)[0]
+            if c.rate is not None:
+                y0 = float(np.interp(c.anchor, t, norm))
+                ax.semilogy(t, y0 * np.exp(c.rate * (t - c.anchor)), "--", color=line.get_color(),
+                            label=f"{c.rate_label} {c.rate:.3f}")
+            if c.window is not None:
+                ax.axvspan(*c.window, color=line.get_color(), alpha=0.08, lw=0)
+        ax.set_xlabel("t")
+        ax.set_ylabel("L2 norm")
+        ax.set_title(panel_title, fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", dpi=120)

@@ -17,7 +17,10 @@ variable                dimensions           meaning
 and the attributes ``mode``, ``mu_c``, ``mu_o``, ``alpha_c``, ``alpha_o`` (where they apply),
 ``plant`` (the plant file's text) and ``version``.  The design file holds one variable per kernel
 or matrix function ``X`` with dimensions ``(X_row, X_col[, z][, zeta])`` on one common uniform
-grid of [0, 1], rows and columns numbered from 1, NaN outside the kernel's domain.
+grid of [0, 1], rows and columns numbered from 1, NaN outside the kernel's domain.  A function
+of one argument that jumps carries the variable attribute ``breakpoints`` (the points where it
+jumps; an extension of the contract, for example the observer gain L), so that a reader can
+rebuild the jumps instead of interpolating across them.
 
 Both files are written atomically (:func:`backstepping.io.atomic_write`): they appear whole or
 not at all.
@@ -292,13 +295,17 @@ class DesignVariable:
     ``args`` (``()`` a constant matrix, ``("z",)``, ``("zeta",)`` or ``("z", "zeta")``).
     ``domain`` masks a kernel with NaN outside its domain: ``"lower"`` keeps zeta <= z (for
     example P and K), ``"upper"`` keeps zeta >= z (for example P_bar), ``"square"`` keeps all.
-    NaN already in ``values`` (a singular end point) is kept.
+    NaN already in ``values`` (a singular end point) is kept.  ``breakpoints`` (a function of one
+    argument only) lists the points where the function jumps (written as the variable's attribute
+    ``breakpoints``): the samples at the grid points on either side belong to the pieces on
+    either side, so that a reader can rebuild the jumps instead of interpolating across them.
     """
 
     values: np.ndarray
     args: tuple[str, ...] = ()
     domain: Domain = "square"
     long_name: str = ""
+    breakpoints: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         values = np.asarray(self.values, dtype=float)
@@ -312,6 +319,12 @@ class DesignVariable:
             )
         if self.domain != "square" and self.args != ("z", "zeta"):
             raise ValueError(f"domain {self.domain!r} applies only to kernels of (z, zeta)")
+        bps = tuple(float(b) for b in self.breakpoints)
+        object.__setattr__(self, "breakpoints", bps)
+        if bps and len(self.args) != 1:
+            raise ValueError("breakpoints apply only to functions of one argument (z or zeta)")
+        if any(not 0.0 < b < 1.0 for b in bps) or list(bps) != sorted(set(bps)):
+            raise ValueError(f"breakpoints must be increasing and inside (0, 1), are {bps}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -364,6 +377,8 @@ def design_dataset(
         var_attrs: dict[str, str] = {"domain": var.domain}
         if var.long_name:
             var_attrs["long_name"] = var.long_name
+        if var.breakpoints:
+            var_attrs["breakpoints"] = np.asarray(var.breakpoints, dtype=float)  # type: ignore[assignment]
         data[name] = xr.Variable((f"{name}_row", f"{name}_col", *var.args), values, attrs=var_attrs)
     clean: dict[str, AttrValue] = {k: v for k, v in attrs.items() if v is not None}
     clean.setdefault("version", _version())
@@ -396,10 +411,12 @@ def read_design(path: str | Path) -> Design:
         variables: dict[str, DesignVariable] = {}
         for name, da in ds.data_vars.items():
             args = tuple(d for d in da.dims if d in ("z", "zeta"))
+            bps = da.attrs.get("breakpoints")
             variables[str(name)] = DesignVariable(
                 values=da.values,
                 args=args,
                 domain=da.attrs.get("domain", "square"),
                 long_name=str(da.attrs.get("long_name", "")),
+                breakpoints=() if bps is None else tuple(np.atleast_1d(np.asarray(bps, dtype=float)).tolist()),
             )
         return Design(z=ds["z"].values, variables=variables, attrs=dict(ds.attrs))

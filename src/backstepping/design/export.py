@@ -1,6 +1,16 @@
-"""The design file's variables of a state-feedback design, and the gains read back from a file."""
+"""The design file's variables (``cli-and-results.md``) of the state feedback and of the observer,
+and the gains read back from a design file.
+
+State feedback (Section III): P, P_I, F0_tilde, K, A0_tilde (K_I), N, Q, k_w, k_x (+ k_x_singular).
+Observer (Section IV): P_bar, K_bar, N_bar, Q_bar, F0_bar, A0_bar, L_w, L (+ L_singular), M_w and
+the constant matrices L_0, L_1.  Every function is sampled on the design's uniform grid of [0, 1]
+(``z`` and ``zeta``), rows and columns numbered from 1 as in the paper, NaN outside the kernel's
+domain and at a singular point.
+"""
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -8,7 +18,39 @@ from ..results import DesignVariable
 from ..simulate.feedback import GainFunction
 from .state_feedback import ControllerKernels, design_variables
 
-__all__ = ["state_feedback_variables", "gains_from_design"]
+if TYPE_CHECKING:  # pragma: no cover
+    from ..results import Design
+    from ..simulate.observer import ObserverGains
+    from .observer import ObserverDesign
+
+__all__ = [
+    "state_feedback_variables",
+    "gains_from_design",
+    "observer_variables",
+    "observer_gains_from_design",
+    "observer_gains_from_file",
+    "piecewise_sqrt_gain",
+    "gain_jumps",
+    "OBSERVER_GAIN_VARIABLES",
+]
+
+#: The design-file variables the observer (obs) needs (``simulate --design`` reads them back).
+OBSERVER_GAIN_VARIABLES: tuple[str, ...] = ("L_w", "L", "L_0", "L_1")
+
+
+def _kernel(a: Any) -> np.ndarray:
+    """(Z, S, r, c) samples -> (r, c, Z, S), the design file's axis order."""
+    return np.moveaxis(np.asarray(a, dtype=float), (0, 1), (-2, -1))
+
+
+def _function(a: Any) -> np.ndarray:
+    """(Z, r, c) samples -> (r, c, Z)."""
+    return np.moveaxis(np.asarray(a, dtype=float), 0, -1)
+
+
+def _finite_or_nan(a: Any) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    return np.where(np.isfinite(a), a, np.nan)
 
 
 def state_feedback_variables(design) -> dict[str, DesignVariable]:  # type: ignore[no-untyped-def]
@@ -21,12 +63,11 @@ def state_feedback_variables(design) -> dict[str, DesignVariable]:  # type: igno
     z = kernels.grid
     Z, S = np.meshgrid(z, z, indexing="ij")
     out = design_variables(kernels)
-    lower = lambda a: np.moveaxis(np.asarray(a, dtype=float), (0, 1), (-2, -1))  # noqa: E731
-    fn = lambda a: np.moveaxis(np.asarray(a, dtype=float), 0, -1)  # noqa: E731
+    lower = _kernel
+    fn = _function
     out["N"] = DesignVariable(values=lower(design.N(Z, S)), args=("z", "zeta"), domain="square",
                               long_name="decoupling kernel N of (Ke:fs)")
-    Qv = design.Q.Q(Z, S)
-    Qv = np.where(np.isfinite(Qv), Qv, np.nan)
+    Qv = _finite_or_nan(design.Q.Q(Z, S))
     out["Q"] = DesignVariable(values=lower(Qv), args=("z", "zeta"), domain="lower", long_name="kernel Q of (app:k2)")
     out["k_w"] = DesignVariable(values=fn(design.k_w.values), args=("zeta",), long_name="gain k_w of (sff1), (sfb2)")
     kx = design.k_x_on_grid()
@@ -49,3 +90,205 @@ def gains_from_design(zeta: np.ndarray, k_w: np.ndarray, k_x: np.ndarray, k_x_si
         if not np.all(np.isfinite(a)):
             raise ValueError("the design file's gains are not finite")
     return GainFunction(np.asarray(zeta, dtype=float), kw), GainFunction(np.asarray(zeta, dtype=float), kx, singular=k_x_singular)
+
+
+# ------------------------------------------------------------------------------- observer
+def observer_variables(design: ObserverDesign) -> dict[str, DesignVariable]:
+    """The observer's variables of the design file, on the design grid z_k = k/N.
+
+    Kernels of (bcoordobs), (app:k1o): ``P_bar`` (n_- x n_-, domain 0 <= z <= zeta <= 1, NaN
+    below), ``F0_bar`` (F-bar_0(zeta), strictly upper triangular), ``K_bar`` (K-bar(z, zeta) on
+    zeta <= z: only its columns 1..n_- are computed, the e_- columns that the observer needs, so
+    it is written n x n_-), ``A0_bar`` (A-bar_0(zeta), columns 1..n_-: A-bar_{0,-}); ``M_w`` of
+    (obsgain1b); the decoupling kernel ``N_bar`` of (Ke:fso) (square); the kernel ``Q_bar`` of
+    (app:k2o) (zeta <= z; its diagonal entries are singular along the diagonal, where the
+    (z - zeta)^{-1/2} singularity that starts at (0, 0) travels: NaN there); the gains of (obsgain1),
+    (obsgain2): ``L_w`` (n_- x n_-), ``L`` (n x n_-; its bounded part, NaN at the singular end
+    point z = 0 in the entries with L_singular != 0), ``L_singular`` (the coefficient of z^{-1/2}
+    in L, constant n x n_-), and the constants ``L_0``, ``L_1``.
+    """
+    kernels = design.kernels
+    gains = design.gains
+    z = np.asarray(kernels.grid, dtype=float)
+    Z, S = np.meshgrid(z, z, indexing="ij")
+    m = design.plant.n_minus
+    n = design.plant.n
+    out: dict[str, DesignVariable] = {
+        "P_bar": DesignVariable(values=_kernel(_finite_or_nan(kernels.P.P_bar(Z, S))), args=("z", "zeta"),
+                                domain="upper", long_name="parabolic observer kernel P-bar of (bcoordobs), (app:k1o)"),
+        "F0_bar": DesignVariable(values=_function(kernels.P.F0_bar(z)), args=("zeta",),
+                                 long_name="F-bar_0(zeta) of (obset2), strictly upper triangular"),
+        "K_bar": DesignVariable(values=_kernel(_finite_or_nan(kernels.K.K_bar(Z, S))), args=("z", "zeta"),
+                                domain="lower",
+                                long_name=f"hyperbolic observer kernel K-bar of (bcoordobs), (app:k1o): "
+                                f"columns 1..{m} (the e_- columns) of the {n} x {n} kernel"),
+        "A0_bar": DesignVariable(values=_function(kernels.K.A_bar0(z)), args=("zeta",),
+                                 long_name=f"A-bar_0(zeta) of (app:k1o): columns 1..{m} (A-bar_0,-)"),
+        "M_w": DesignVariable(values=_function(kernels.M_w), args=("z",),
+                              long_name="M_w(z) = -T-bar_w[P-bar(., 1) Theta(1)](z) of (obsgain1b)"),
+        "N_bar": DesignVariable(values=_kernel(_finite_or_nan(design.N_bar(Z, S))), args=("z", "zeta"),
+                                domain="square", long_name="observer decoupling kernel N-bar of (Ke:fso)"),
+        "Q_bar": DesignVariable(values=_kernel(_finite_or_nan(design.Q.Q(Z, S))), args=("z", "zeta"),  # type: ignore[attr-defined]
+                                domain="lower",
+                                long_name="kernel Q-bar of (app:k2o) (NaN where singular: its diagonal entries on zeta = z)"),
+    }
+    out["L_w"] = DesignVariable(values=_function(gains.L_w(z)), args=("z",), long_name="observer gain L_w(z) of (obsgain1b)")
+    if getattr(gains, "L_singular_points", ()):
+        raise NotImplementedError(
+            "the design file has no variable for singular points of L inside (0, 1) (non-diagonal G_3^2)"
+        )
+    sing = np.zeros((n, m)) if gains.L_singular is None else np.asarray(gains.L_singular, dtype=float)
+    Lb = np.asarray(GainFunction(gains.L.zeta, gains.L.values)(z), dtype=float)  # the bounded part only
+    Lb[0] = np.where(sing != 0.0, np.nan, Lb[0])
+    out["L"] = DesignVariable(values=_function(Lb), args=("z",), breakpoints=gain_jumps(gains.L),
+                              long_name="observer gain L(z) of (obsgain1a): bounded part (L = L + L_singular z^(-1/2)); "
+                              "jumps at the breakpoints, ~ c0 + c1 (z - b)^(1/2) to the right of z = 0 and of each")
+    out["L_singular"] = DesignVariable(values=sing, args=(), long_name="coefficient of z^(-1/2) in the observer gain L")
+    out["L_0"] = DesignVariable(values=np.asarray(gains.L_0, dtype=float), long_name="observer gain L_0 = H_2^1")
+    out["L_1"] = DesignVariable(values=np.asarray(gains.L_1, dtype=float), long_name="observer gain L_1 = H_3^1")
+    return out
+
+
+def gain_jumps(gain: GainFunction, *, tol: float = 1e-12) -> tuple[float, ...]:
+    """The points where a :class:`~backstepping.simulate.feedback.GainFunction` jumps (two
+    abscissae a rounding error apart), inside (0, 1)."""
+    zeta = np.asarray(gain.zeta, dtype=float)
+    close = np.flatnonzero(np.diff(zeta) < tol)
+    return tuple(float(zeta[k]) for k in close if 0.0 < zeta[k] < 1.0)
+
+
+#: graded abscissae of a rebuilt piece above its start a: a + (z_first - a) 2^-j, j = 1.._GRADE
+_GRADE = 12
+
+
+def _sqrt_fit(x: np.ndarray, start: float, values: np.ndarray) -> np.ndarray:
+    """Coefficients (c_0, c_1, c_2) of c_0 + c_1 (x - start)^{1/2} + c_2 (x - start) through the
+    three samples ``values`` (3, ...) at ``x`` (3,)."""
+    d = np.asarray(x, dtype=float) - start
+    V = np.stack([np.ones(3), np.sqrt(d), d], axis=1)
+    return np.linalg.solve(V, values.reshape(3, -1)).reshape((3,) + values.shape[1:])
+
+
+def piecewise_sqrt_gain(z: np.ndarray, samples: np.ndarray, *, breakpoints: tuple[float, ...] = ()) -> GainFunction:
+    """A gain rebuilt from its samples on the grid ``z`` (``samples``: (Z, rows, cols), NaN allowed
+    at z = 0), piece by piece between 0, the ``breakpoints`` and 1.
+
+    Each piece [a, e] behaves like c_0 + c_1 (z - a)^{1/2} + c_2 (z - a) to the right of a (the
+    bounded part of the observer gain L next to the z^{-1/2} singularity of (obsg2a) and above each
+    jump of K-bar(., 0): the traces of Q-bar are series in (z - a)^{1/2}).  That form is fitted to
+    the piece's first three samples (at z = 0 the sample at 0 itself where it is finite) and
+    evaluated at graded abscissae in the first cell; the piece's left end value at a breakpoint
+    between grid points is extrapolated linearly from its last two samples.  Where a piece has
+    fewer samples, lower-order fits are used.  Without breakpoints and with smooth samples this is
+    the P1 interpolant except in the first cell."""
+    z = np.asarray(z, dtype=float)
+    samples = np.asarray(samples, dtype=float)
+    eps = 1e-12
+    starts = [0.0, *breakpoints]
+    ends = [*breakpoints, 1.0]
+    xs: list[np.ndarray] = []
+    vs: list[np.ndarray] = []
+    for a, e in zip(starts, ends, strict=True):
+        inner = np.flatnonzero((z > a + eps) & (z <= e + eps))
+        iz, iv = z[inner], samples[inner]
+        if iz.size == 0:
+            continue
+        px: list[float] = []
+        pv: list[np.ndarray] = []
+        graded = a + (iz[0] - a) * 2.0 ** -np.arange(_GRADE, 0, -1, dtype=float)
+        if iz.size >= 3:
+            c = _sqrt_fit(iz[:3], a, iv[:3])
+            if a == 0.0:
+                # where the sample at z = 0 is finite, fit through it and the next two
+                ok = np.isfinite(samples[0])
+                first = np.where(ok, samples[0], 0.0)
+                c0 = _sqrt_fit(np.array([0.0, iz[0], iz[1]]), 0.0, np.concatenate([first[None], iv[:2]]))
+                c = np.where(ok[None], c0, c)
+            d = graded - a
+            start = c[0]
+            gv = c[0][None] + c[1][None] * np.sqrt(d)[:, None, None] + c[2][None] * d[:, None, None]
+            px += [a, *graded.tolist()]
+            pv += [start, *gv]
+        elif iz.size == 2:
+            start = iv[0] + (iv[0] - iv[1]) / (iz[1] - iz[0]) * (iz[0] - a)
+            px.append(a)
+            pv.append(start)
+        else:
+            px.append(a)
+            pv.append(iv[0])
+        if a == 0.0:
+            pv[0] = np.where(np.isfinite(samples[0]), samples[0], pv[0])
+        px += iz.tolist()
+        pv += list(iv)
+        if e < 1.0 and iz[-1] < e - eps:  # the left limit at the breakpoint e
+            endv = iv[-1] if iz.size < 2 else iv[-1] + (iv[-1] - iv[-2]) / (iz[-1] - iz[-2]) * (e - iz[-1])
+            px.append(e)
+            pv.append(endv)
+        if xs:  # the right limit sits a rounding error above the left one
+            px[0] = float(np.nextafter(max(px[0], float(xs[-1][-1])), 2.0))
+        xs.append(np.asarray(px, dtype=float))
+        vs.append(np.stack(pv))
+    zeta = np.concatenate(xs)
+    values = np.concatenate(vs)
+    if np.any(np.diff(zeta) <= 0.0):  # pragma: no cover - the construction keeps them increasing
+        raise ValueError("rebuilt gain abscissae are not increasing")
+    return GainFunction(zeta, values)
+
+
+def observer_gains_from_design(
+    z: np.ndarray,
+    *,
+    L_w: np.ndarray,
+    L: np.ndarray,
+    L_singular: np.ndarray | None,
+    L_0: np.ndarray,
+    L_1: np.ndarray,
+    L_breakpoints: tuple[float, ...] = (),
+) -> ObserverGains:
+    """The observer gains of (obsgain1), (obsgain2) from design-file arrays (L_w: (m, m, Z),
+    L: (n, m, Z), L_singular: (n, m) or None, L_0, L_1: (m, m); ``L_breakpoints``: the jumps of L,
+    the ``breakpoints`` attribute of the file's L).
+
+    L's bounded part is rebuilt by :func:`piecewise_sqrt_gain`: its NaN at the singular end
+    point z = 0 becomes the value of its c_0 + c_1 z^{1/2} + c_2 z behaviour fitted to the next
+    grid points, and its jumps are restored at the breakpoints."""
+    from ..simulate.observer import ObserverGains
+
+    z = np.asarray(z, dtype=float)
+    lw = np.moveaxis(np.asarray(L_w, dtype=float), -1, 0)
+    lb = np.moveaxis(np.asarray(L, dtype=float), -1, 0).copy()
+    if z.size < 4:
+        raise ValueError("the design grid is too coarse for the observer gains (fewer than 4 points)")
+    for name, a in (("L_w", lw), ("L", lb[1:]), ("L_0", L_0), ("L_1", L_1)):
+        if not np.all(np.isfinite(np.asarray(a, dtype=float))):
+            raise ValueError(f"the design file's observer gain {name} is not finite")
+    L_gain = piecewise_sqrt_gain(z, lb, breakpoints=tuple(L_breakpoints))
+    if not np.all(np.isfinite(L_gain.values)):
+        raise ValueError("the design file's observer gain L is not finite")
+    sing = None
+    if L_singular is not None:
+        sing = np.asarray(L_singular, dtype=float)
+        if not np.all(np.isfinite(sing)):
+            raise ValueError("the design file's L_singular is not finite")
+        if not np.any(sing):
+            sing = None
+    return ObserverGains(
+        L_w=GainFunction(z, lw),
+        L_0=np.asarray(L_0, dtype=float),
+        L_1=np.asarray(L_1, dtype=float),
+        L=L_gain,
+        L_singular=sing,
+    )
+
+
+def observer_gains_from_file(design: Design) -> ObserverGains:
+    """:func:`observer_gains_from_design` on a design file read by :func:`backstepping.results.read_design`;
+    raises KeyError naming the first observer variable it lacks."""
+    for name in OBSERVER_GAIN_VARIABLES:
+        if name not in design.variables:
+            raise KeyError(name)
+    sing = design["L_singular"] if "L_singular" in design.variables else None
+    return observer_gains_from_design(
+        design.z, L_w=design["L_w"], L=design["L"], L_singular=sing, L_0=design["L_0"], L_1=design["L_1"],
+        L_breakpoints=design.variables["L"].breakpoints,
+    )
