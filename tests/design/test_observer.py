@@ -168,3 +168,89 @@ def test_alpha_o_refusals() -> None:
         design_observer(plant, mu_o=-10.0, n=50)
     with pytest.raises(PlantError, match="G1_1 != 0"):
         design_observer(load_plant(EXAMPLES + "paper-example-1.toml"), mu_o=6.0, n=50)
+
+
+# ------------------------------------------------------------------------------ random plants
+from .test_other_plants import _RANDOM_SETTINGS, _matrix, _num, _q  # noqa: E402
+
+
+@st.composite
+def random_observer_plants(draw, n_plus: st.SearchStrategy[int]):  # type: ignore[no-untyped-def]
+    """A plant of the class in strict feedforward form: smooth coefficients with the orderings of
+    Section II, small couplings in a random subset of the blocks an observer admits (H_3^3 aside,
+    see the module docstring), a full invertible G_3^2 and a mu_o with alpha_o in [-3, -1]."""
+    m = draw(st.integers(1, 2))
+    p = draw(n_plus)
+    n = m + p
+
+    def u(lo: float, hi: float) -> float:
+        return lo + (hi - lo) * draw(st.integers(0, 1000)) / 1000.0
+
+    def decreasing(k: int, lo: float, hi: float) -> list[float]:
+        top = u(lo * 1.6 ** max(k - 1, 0), hi)
+        out = []
+        for _ in range(k):
+            out.append(top)
+            top /= u(1.6, 2.0)
+        return out
+
+    theta = [_q(f"{_num(b)}*(1 + {_num(u(-0.12, 0.12))}*sin({_num(u(1, 4))}*z + {_num(u(0, 6.3))}))")
+             for b in decreasing(m, 0.5, 2.5)]
+    lam = [_q(f"{_num(b)}*(1 + {_num(u(-0.12, 0.12))}*cos({_num(u(1, 3))}*z))") for b in decreasing(m, 1.5, 6.0)]
+    lam += [_q(f"-{_num(b)}*(1 + {_num(u(-0.12, 0.12))}*z)") for b in decreasing(p, 1.5, 5.0)[::-1]]
+    F = [[_q(f"{_num(u(-0.5, 2.5) if i == j else u(-0.6, 0.6))} + {_num(u(-0.5, 0.5))}*cos(pi*z)")
+          for j in range(m)] for i in range(m)]
+    A = [[_q("0") if i == j else _q(f"{_num(u(-0.6, 0.6))} + {_num(u(-0.4, 0.4))}*z") for j in range(n)]
+         for i in range(n)]
+    Q0 = [_num(u(-0.5, 1.0)) for _ in range(m)]
+    G = [[_num((1 if draw(st.booleans()) else -1) * u(0.6, 1.8)) if i == j else _num(u(-0.5, 0.5))
+          for j in range(m)] for i in range(m)]
+    lines = ["[parabolic]", f"theta = [{', '.join(theta)}]", f"F = {_matrix(F)}", f"Q0 = [{', '.join(Q0)}]",
+             "[hyperbolic]", f"lambda = [{', '.join(lam)}]", f"A = {_matrix(A)}"]
+    if p:
+        lines.append(f"Qplus = {_matrix([[_num(u(-1, 1)) for _ in range(m)] for _ in range(p)])}")
+        lines.append(f"Qminus = {_matrix([[_num(u(-1, 1)) for _ in range(p)] for _ in range(m)])}")
+    lines += ["[coupling]", f"G3_2 = {_matrix(G)}"]
+    s = 0.6
+    blocks = {
+        "H1_1": (m, lambda: _q(f"{_num(u(-s, s))} + {_num(u(-s, s))}*z")),
+        "H1_2": (p, lambda: _q(f"{_num(u(-s, s))}*(1 - z)")),
+        "H1_3": (n, lambda: _q(f"{_num(u(-s, s))}*sin(pi*z)")),
+        "H1_4": (n, lambda: _q(f"{_num(u(-s, s))}*exp({_num(u(-1, 1))}*(z - zeta))")),
+        "H1_5": (n, lambda: _q(f"{_num(u(-s, s))}*cos(z + {_num(u(-1, 1))}*zeta)")),
+        "H2_1": (m, lambda: _num(u(-s, s))),
+        "H2_3": (n, lambda: _q(f"{_num(u(-s, s))}*(1 + zeta)")),
+        "H3_1": (m, lambda: _num(u(-1.5, 1.5))),
+        "H3_2": (p, lambda: _num(u(-s, s))),
+    }
+    for name, (cols, entry) in blocks.items():
+        if cols and draw(st.booleans()):
+            lines.append(f"{name} = {_matrix([[entry() for _ in range(cols)] for _ in range(m)])}")
+    text = "\n".join(lines) + "\n"
+    plant = loads_plant(text, path="<random>")
+    from backstepping.design.target import mu_max
+
+    mu_o = mu_max(plant) + u(1.0, 3.0)
+    return text, plant, mu_o
+
+
+#: kernel grid of the random plants and the bound on |ev - alpha_o| / |alpha_o| (n_w = 24/48
+#: extrapolated, n_x = 192)
+RANDOM_N = 80
+RANDOM_TOL = 5e-3
+
+
+def _check_random_observer(text: str, plant, mu_o: float) -> None:  # type: ignore[no-untyped-def]
+    d = design_observer(plant, mu_o=mu_o, n=RANDOM_N)
+    ev = error_spectrum(plant, d.gains, n_x=192, count=2)
+    print(f"n_- = {plant.n_minus}, n_+ = {plant.n_plus}: alpha_o {d.alpha_o:.4f}, rel. error "
+          f"{abs(ev[0].real - d.alpha_o) / abs(d.alpha_o):.2e}, next {ev[1].real:.3f}")
+    assert abs(ev[0].imag) < 1e-9, text
+    assert abs(ev[0].real - d.alpha_o) <= RANDOM_TOL * abs(d.alpha_o), text
+    assert ev[1].real < d.alpha_o - 0.3, text
+
+
+@_RANDOM_SETTINGS
+@given(random_observer_plants(st.integers(0, 2)))
+def test_random_plants_error_eigenvalue_is_alpha_o(example) -> None:  # type: ignore[no-untyped-def]
+    _check_random_observer(*example)
