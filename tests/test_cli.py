@@ -1048,3 +1048,44 @@ def test_design_variable_breakpoints_round_trip(tmp_path: Path) -> None:
         DesignVariable(values=np.ones((1, 1, 11)), args=("z",), breakpoints=(0.5, 0.25))
     with pytest.raises(ValueError, match="one argument"):
         DesignVariable(values=np.ones((1, 1)), breakpoints=(0.5,))
+
+
+PLANT_NONDIAGONAL_G32 = """
+name = "observer: n_- = 2, n_+ = 0, non-diagonal G3_2"
+[parabolic]
+theta = ["1.5 + 0.3*z^2", "0.8 - 0.2*sin(pi*z)"]
+F = [["1 + z", "0.5*cos(pi*z)"], ["exp(-z)", "2 - z^2"]]
+Q0 = [0.5, -0.4]
+[hyperbolic]
+lambda = ["4 + cos(z)", "2 + z/2"]
+A = [["0", "1 + z"], ["-0.5*exp(z)", "0"]]
+[coupling]
+H3_1 = [[1, 0], [-0.5, 1.5]]
+G3_2 = [[1, 0], [0.5, 2]]
+[initial]
+w = ["cos(pi*z/2)", "1 - z^2"]
+x = ["sin(pi*z)", "z"]
+"""
+
+
+def test_design_file_keeps_interior_singular_points_of_L(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A non-diagonal G_3^2 gives L a term c (z - b)^{-1/2} inside (0, 1): the design file keeps it
+    (``L_singular_points``) and the gains read back inject the same as the design's."""
+    from backstepping.design.export import observer_gains_from_file
+    from backstepping.design.observer import design_observer
+    from backstepping.plantfile import loads_plant
+    from backstepping.simulate.observer import observer_injection
+    from backstepping.simulate.system import discretise
+
+    plant_file = tmp_path / "p.toml"
+    plant_file.write_text(PLANT_NONDIAGONAL_G32)
+    out = tmp_path / "d.nc"
+    assert main(["design", str(plant_file), "--mu-o", "2", "--out", str(out), "--n", "60"]) == 0
+    back = observer_gains_from_file(results.read_design(out))
+    d = design_observer(loads_plant(PLANT_NONDIAGONAL_G32), mu_o=2.0, n=60)
+    assert len(d.gains.L_singular_points) == 1 and len(back.L_singular_points) == 1
+    (b0, c0), (b1, c1) = d.gains.L_singular_points[0], back.L_singular_points[0]
+    assert b0 == b1 and np.array_equal(c0, c1) and 0.0 < b0 < 1.0 and np.any(c0)
+    disc = discretise(d.plant, n_w=24, n_x=96)
+    e0, e1 = observer_injection(disc, d.gains), observer_injection(disc, back)
+    assert np.max(np.abs(e1 - e0)) < 5e-3 * np.max(np.abs(e0))

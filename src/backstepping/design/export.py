@@ -133,10 +133,15 @@ def observer_variables(design: ObserverDesign) -> dict[str, DesignVariable]:
                                 long_name="kernel Q-bar of (app:k2o) (NaN where singular: its diagonal entries on zeta = z)"),
     }
     out["L_w"] = DesignVariable(values=_function(gains.L_w(z)), args=("z",), long_name="observer gain L_w(z) of (obsgain1b)")
-    if getattr(gains, "L_singular_points", ()):
-        raise NotImplementedError(
-            "the design file has no variable for singular points of L inside (0, 1) (non-diagonal G_3^2)"
-        )
+    points = tuple(getattr(gains, "L_singular_points", ()))
+    if points:
+        # interior singular terms c_k (z - b_k)^{-1/2} [z > b_k] (a non-diagonal G_3^2): one row per
+        # point, [b_k, c_k flattened row-major (n x n_-)]
+        table = np.array([[float(b)] + list(np.asarray(c, dtype=float).ravel()) for b, c in points])
+        out["L_singular_points"] = DesignVariable(
+            values=table, args=(),
+            long_name=f"interior singular terms of L: row k = [b_k, c_k (n x n_- = {n} x {m}, row-major)], "
+            "L += c_k (z - b_k)^(-1/2) for z > b_k")
     sing = np.zeros((n, m)) if gains.L_singular is None else np.asarray(gains.L_singular, dtype=float)
     Lb = np.asarray(GainFunction(gains.L.zeta, gains.L.values)(z), dtype=float)  # the bounded part only
     Lb[0] = np.where(sing != 0.0, np.nan, Lb[0])
@@ -244,6 +249,7 @@ def observer_gains_from_design(
     L_0: np.ndarray,
     L_1: np.ndarray,
     L_breakpoints: tuple[float, ...] = (),
+    L_singular_points: np.ndarray | None = None,
 ) -> ObserverGains:
     """The observer gains of (obsgain1), (obsgain2) from design-file arrays (L_w: (m, m, Z),
     L: (n, m, Z), L_singular: (n, m) or None, L_0, L_1: (m, m); ``L_breakpoints``: the jumps of L,
@@ -272,12 +278,20 @@ def observer_gains_from_design(
             raise ValueError("the design file's L_singular is not finite")
         if not np.any(sing):
             sing = None
+    points: list[tuple[float, np.ndarray]] = []
+    if L_singular_points is not None:
+        table = np.asarray(L_singular_points, dtype=float)
+        n, m = lb.shape[1], lb.shape[2]
+        if table.ndim != 2 or table.shape[1] != 1 + n * m or not np.all(np.isfinite(table)):
+            raise ValueError(f"the design file's L_singular_points must be finite rows [b, {n} x {m} coefficients]")
+        points = [(float(row[0]), row[1:].reshape(n, m)) for row in table]
     return ObserverGains(
         L_w=GainFunction(z, lw),
         L_0=np.asarray(L_0, dtype=float),
         L_1=np.asarray(L_1, dtype=float),
         L=L_gain,
         L_singular=sing,
+        L_singular_points=tuple(points),
     )
 
 
@@ -291,4 +305,5 @@ def observer_gains_from_file(design: Design) -> ObserverGains:
     return observer_gains_from_design(
         design.z, L_w=design["L_w"], L=design["L"], L_singular=sing, L_0=design["L_0"], L_1=design["L_1"],
         L_breakpoints=design.variables["L"].breakpoints,
+        L_singular_points=design["L_singular_points"] if "L_singular_points" in design.variables else None,
     )
