@@ -149,6 +149,13 @@ class ObserverKernels:
     M_w: np.ndarray = field(repr=False)
 
     @cached_property
+    def A_bar0_minus(self) -> Callable[[np.ndarray], np.ndarray]:
+        """A-bar_{0,-}(zeta) as a piecewise cubic through its grid values (it is continuous: the jump
+        lines of K-bar meet z = 1 only at zeta = 1); evaluating the kernel trace point by point is the
+        costliest part of the sources of (Ke:fso) and (app:k2o)."""
+        return _interp_fn(self.grid, np.asarray(self.K.A_bar0(self.grid), dtype=float))
+
+    @cached_property
     def K_bar_minus(self) -> np.ndarray:
         """K-bar(z_k, z_l) E_- on the grid for l <= k, 0 above (evaluated once, when a coupling needs it)."""
         z = self.grid
@@ -366,7 +373,7 @@ def observer_decoupling_equations(kernels: ObserverKernels, couplings: ObserverC
         return np.asarray(plant.Theta(s), dtype=float)
 
     Mw = _interp_fn(z, kernels.M_w)
-    A0m = _by_unique(kernels.K.A_bar0)  # (..., m, m), strictly upper
+    A0m = kernels.A_bar0_minus  # (..., m, m), strictly upper
     P11 = kernels.P.P_bar_11
     H3fn = _interp_fn(z, couplings.H3) if np.any(couplings.H3) else None
     H2fn = _interp_fn(z, couplings.H2) if np.any(couplings.H2) else None
@@ -514,7 +521,7 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesig
     # Gamma-bar_0 = A-bar_{0,-} - G_3^2 P-bar(1,1) H-bar_{3,-} - G_3^2 N-bar_z(1, zeta)   (app:k2o)
     # N-bar_z(1, zeta) = [flux(1 - zeta)]^T Lambda^-(zeta)^{-1}, flux = c z^{-1/2} + regular(z)
     c = Nt.flux_singular_coefficient  # (m, m)
-    A0_bar = _by_unique(kernels.K.A_bar0)
+    A0_bar = kernels.A_bar0_minus
     gamma_sing = -G32 @ c.T / lam1[None, :]
 
     def gamma_reg(s: np.ndarray) -> np.ndarray:
