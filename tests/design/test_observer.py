@@ -14,9 +14,8 @@ design's error on its grid plus a sim-grid remainder.
 Plants:
 
 * the paper's example 2 (mu_o = 6: alpha_o = -8.3193);
-* ``OBS_1X1``: n_- = 1, n_+ = 1 with every coupling block of (HGmat) an observer allows but H_3^3
-  (H_1^1 ... H_1^5, H_2^1 ... H_2^3, H_3^1, H_3^2; H_3^3 is left out because of the simulator's
-  spurious algebraic loop, see README limits);
+* ``OBS_1X1``: n_- = 1, n_+ = 1 with every coupling block of (HGmat) an observer allows
+  (H_1^1 ... H_1^5, H_2^1 ... H_2^3, H_3^1 ... H_3^3, G_3^2);
 * ``OBS_2X0``: n_- = 2, n_+ = 0, Volterra H_1^4, integral H_2^3, non-diagonal H_3^1 and G_3^2 (the
   latter makes Gamma-bar_0 non-diagonal: ^-L~ gets an interior (z - b)^{-1/2} singularity);
 * ``OBS_1X2``: n_- = 1, n_+ = 2, H_1^2 and H_3^2 on x_+(1), Fredholm H_1^5, negative H_3^1;
@@ -44,7 +43,7 @@ from backstepping.simulate.system import discretise
 EXAMPLES = "src/backstepping/examples/"
 
 OBS_1X1 = """
-name = "observer: n_- = 1, n_+ = 1, all observer couplings but H3_3"
+name = "observer: n_- = 1, n_+ = 1, every coupling an observer admits"
 [parabolic]
 theta = ["1 + z/2 + 0.1*sin(3*z)"]
 F = [["2 + sin(pi*z)"]]
@@ -65,6 +64,7 @@ H2_2 = [[0.2]]
 H2_3 = [["1 + zeta", "zeta"]]
 H3_1 = [[2]]
 H3_2 = [[0.3]]
+H3_3 = [["zeta^2", "1 - zeta"]]
 G3_2 = [[1]]
 [initial]
 w = ["cos(pi*z/2)"]
@@ -177,8 +177,8 @@ from .test_other_plants import _RANDOM_SETTINGS, _matrix, _num, _q  # noqa: E402
 @st.composite
 def random_observer_plants(draw, n_plus: st.SearchStrategy[int]):  # type: ignore[no-untyped-def]
     """A plant of the class in strict feedforward form: smooth coefficients with the orderings of
-    Section II, small couplings in a random subset of the blocks an observer admits (H_3^3 aside,
-    see the module docstring), a full invertible G_3^2 and a mu_o with alpha_o in [-3, -1]."""
+    Section II, small couplings in a random subset of the blocks an observer admits, a full
+    invertible G_3^2 and a mu_o with alpha_o in [-3, -1]."""
     m = draw(st.integers(1, 2))
     p = draw(n_plus)
     n = m + p
@@ -222,6 +222,7 @@ def random_observer_plants(draw, n_plus: st.SearchStrategy[int]):  # type: ignor
         "H2_3": (n, lambda: _q(f"{_num(u(-s, s))}*(1 + zeta)")),
         "H3_1": (m, lambda: _num(u(-1.5, 1.5))),
         "H3_2": (p, lambda: _num(u(-s, s))),
+        "H3_3": (n, lambda: _q(f"{_num(u(-s, s))}*zeta^2")),
     }
     for name, (cols, entry) in blocks.items():
         if cols and draw(st.booleans()):

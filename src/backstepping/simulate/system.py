@@ -291,7 +291,19 @@ def discretise(plant: Plant, *, n_w: int, n_x: int) -> DiscretePlant:
         if plant.has(f"{prefix}_3"):
             H = plant.block(f"{prefix}_3")(zx)  # (Nx+1, m, n)
             for j in range(n):
-                bld.add(rows, xidx[j], (H[:, :, j] * gx.weights[:, None]).T)
+                W = (H[:, :, j] * gx.weights[:, None]).T  # (m, Nx+1): trapezoid rule
+                if j < m:
+                    # the inflow node x_j(1) of an x_- component is algebraic (hyprfref3): in the
+                    # trapezoid rule it would close an instantaneous loop x_-(1) -> H_3[x] = w(1)
+                    # -> w'(1) -> x_-(1) through G_3^2 (a spurious discrete mode ~ +1/(h_w h_x)).
+                    # Its weight goes onto the quadratic extrapolation 3 x_{N-1} - 3 x_{N-2} + x_{N-3}
+                    # (local error O(h^4)), so the functional sees only differential nodes.
+                    last = W[:, -1].copy()
+                    W[:, -1] = 0.0
+                    W[:, -2] += 3.0 * last
+                    W[:, -3] -= 3.0 * last
+                    W[:, -4] += last
+                bld.add(rows, xidx[j], W)
         return bld.tocsr()
 
     Mb = _Builder((N, N))
