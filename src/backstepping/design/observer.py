@@ -618,7 +618,10 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesig
     # resolves to O(sqrt h) only in the first cell, and the error system is sensitive to it
     h = 1.0 / kernels.n
     starts = np.concatenate([[0.0], steps])
-    graded = (starts[:, None] + h * 2.0 ** -np.arange(1.0, _GRADE + 1.0)[None, :]).ravel()
+    # geometric offsets h 2^-j inside the first cell, and a quadratic grading over a width max(4h, 0.02)
+    # (the sqrt-type layer of the bounded part is a few cells wide: its P1 error peaked at ~1.5 h)
+    offsets = np.concatenate([h * 2.0 ** -np.arange(1.0, _GRADE + 1.0), max(4.0 * h, 0.02) * (np.arange(1.0, 33.0) / 32.0) ** 2])
+    graded = (starts[:, None] + offsets[None, :]).ravel()
     abscissa = np.union1d(np.union1d(z, steps), graded[graded < 1.0])
     left = np.searchsorted(abscissa, steps)  # b itself: the value from below (z -> b-)
     absc = np.insert(abscissa, left + 1, np.nextafter(steps, 2.0))

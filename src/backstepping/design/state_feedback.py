@@ -556,7 +556,9 @@ def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64):  # ty
     breaks = np.array(sorted({float(b) for row in bt.jumps for col in row for b in col}))
     Q1 = Q.Q1
     # g^ on the grid
-    s, w = _rule_to_one(0.0, breaks, panels=panels)
+    # geometric breaks toward s = 0: N(s, zeta) has its sqrt(s)-wide layer at zeta -> 1 there (a
+    # rule graded only toward the breaks and s = 1 left an n-independent 5e-4 in g^ near zeta = 1)
+    s, w = _rule_to_one(0.0, np.union1d(breaks, 2.0 ** -np.arange(1.0, 25.0)), panels=panels)
     Qs = Q1(s)  # (S, m, m)
     Ns = N(s[:, None] * np.ones((1, z.size)), np.ones((s.size, 1)) * z[None, :])  # (S, Z, m, m)
     ghat = N.at_end(z) - np.einsum("s,sij,szjk->zik", w, Qs, Ns)
@@ -581,7 +583,11 @@ def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64):  # ty
         near = np.abs(steps * kernels.n - np.round(steps * kernels.n)) < 1e-9 * kernels.n
         steps = np.where(near, np.round(steps * kernels.n) / kernels.n, steps)
     ends = np.append(steps, 1.0)
-    graded = (ends[:, None] - h * 2.0 ** -np.arange(1.0, _GRADE + 1.0)[None, :]).ravel()
+    # plus a quadratic grading over a width max(4h, 0.02) below each: the sqrt layer of Q(1, .) below
+    # a jump is ~0.01 wide whatever h (example 1: Q_12(1, zeta* - d) from -0.031 at d = 1e-2 to -0.059)
+    offsets = np.concatenate([h * 2.0 ** -np.arange(1.0, _GRADE + 1.0),
+                              max(4.0 * h, 0.02) * (np.arange(1.0, 33.0) / 32.0) ** 2])
+    graded = (ends[:, None] - offsets[None, :]).ravel()
     base = np.union1d(np.union1d(z, steps), graded[graded > 0.0])
     left = np.searchsorted(base, steps)  # the abscissa of b itself (value from below)
     zeta = np.insert(base, left + 1, np.nextafter(steps, 2.0))
