@@ -987,20 +987,19 @@ def test_closed_loop_actuated_boundary(name: str) -> None:
     gains k_w, k_x (the stage-1 state corrected so that x_-(1) = int k_w w + int k_x x), the chain
     T_w, T_x, N, Q evaluated directly.
 
-    The residual falls more slowly than second order, for two reasons in the gains (each side
-    alone converges at second order; measured against n = 400): k_x holds the bounded part of
-    Q(1, .) piecewise linearly, with graded abscissae only within h/2 below its breaks, but below
-    the jump zeta* = 0.6188 of Q_12(1, .) (and below 1) that part varies like sqrt(zeta* - zeta)
-    on a fixed scale (~0.01): int k_x x converges at order ~1.1 there (example 1: 3.6e-5, 1.5e-5,
-    6.6e-6, 3.4e-6 at n = 50 .. 400).  And g^ = N(1, .) - int Q(1, s) N(s, .) ds is integrated
-    with a fixed 64-panel rule not graded toward s = 0, where N(s, .) has its sqrt(s)-wide layer
-    at zeta = 1: an n-independent error of g^ near zeta = 1 (4.7e-4 for 1x1, 8e-6 for example 1)
-    and of int k_w w (1.8e-5 for the 1x1 state), the floor of the 1x1 residual (1.9e-5 at
-    n = 400)."""
+    This check first converged at order 1.65 only, and found two weaknesses of the gains (both
+    fixed in ``feedback_gains``): k_x held the bounded part of Q(1, .) piecewise linearly with graded
+    abscissae only within h/2 below its breaks, while below the jump zeta* = 0.6188 of Q_12(1, .)
+    (and below 1) that part varies like sqrt(zeta* - zeta) on a fixed scale (~0.01); and
+    g^ = N(1, .) - int Q(1, s) N(s, .) ds was integrated with a rule not graded toward s = 0, where
+    N(s, .) has its sqrt(s)-wide layer at zeta = 1 (an n-independent 4.7e-4 in g^ near zeta = 1 for
+    1x1).  With the quadratic grading over max(4h, 0.02) and geometric breaks toward s = 0 it is
+    second order."""
     out = [closed_loop_residual(name, n) for n in NS]
     errs = [o[0] for o in out]
     order = _report(f"{name} (hyprfref3ttf) closed loop", errs)
     print(f"{name} scale |x~_-(1)| {out[-1][1]:.3f}")
-    # measured: example 1 7.2e-5, 2.5e-5, 7.1e-6 (1.67); 1x1 3.2e-4, 8.5e-5, 3.2e-5 (1.65)
-    _falls(errs, order, 1.5)
-    assert errs[-1] < 6e-5
+    # measured: example 1 7.2e-5, 2.1e-5, 4.6e-6 (1.98); 1x1 3.5e-4, 8.3e-5, 1.9e-5 (2.08)
+    # (before the fixes: 7.2e-5, 2.5e-5, 7.1e-6 (1.67) and 3.2e-4, 8.5e-5, 3.2e-5 (1.65))
+    _falls(errs, order, 1.85)
+    assert errs[-1] < 3e-5
