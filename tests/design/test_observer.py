@@ -31,7 +31,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from backstepping.design.observer import design_observer
@@ -171,7 +171,7 @@ def test_alpha_o_refusals() -> None:
 
 
 # ------------------------------------------------------------------------------ random plants
-from .test_other_plants import _RANDOM_SETTINGS, _matrix, _num, _q  # noqa: E402
+from .test_other_plants import _RANDOM_SETTINGS, _matrix, _num, _q, random_coefficients  # noqa: E402
 
 
 @st.composite
@@ -182,34 +182,9 @@ def random_observer_plants(draw, n_plus: st.SearchStrategy[int]):  # type: ignor
     m = draw(st.integers(1, 2))
     p = draw(n_plus)
     n = m + p
-
-    def u(lo: float, hi: float) -> float:
-        return lo + (hi - lo) * draw(st.integers(0, 1000)) / 1000.0
-
-    def decreasing(k: int, lo: float, hi: float) -> list[float]:
-        top = u(lo * 1.6 ** max(k - 1, 0), hi)
-        out = []
-        for _ in range(k):
-            out.append(top)
-            top /= u(1.6, 2.0)
-        return out
-
-    theta = [_q(f"{_num(b)}*(1 + {_num(u(-0.12, 0.12))}*sin({_num(u(1, 4))}*z + {_num(u(0, 6.3))}))")
-             for b in decreasing(m, 0.5, 2.5)]
-    lam = [_q(f"{_num(b)}*(1 + {_num(u(-0.12, 0.12))}*cos({_num(u(1, 3))}*z))") for b in decreasing(m, 1.5, 6.0)]
-    lam += [_q(f"-{_num(b)}*(1 + {_num(u(-0.12, 0.12))}*z)") for b in decreasing(p, 1.5, 5.0)[::-1]]
-    F = [[_q(f"{_num(u(-0.5, 2.5) if i == j else u(-0.6, 0.6))} + {_num(u(-0.5, 0.5))}*cos(pi*z)")
-          for j in range(m)] for i in range(m)]
-    A = [[_q("0") if i == j else _q(f"{_num(u(-0.6, 0.6))} + {_num(u(-0.4, 0.4))}*z") for j in range(n)]
-         for i in range(n)]
-    Q0 = [_num(u(-0.5, 1.0)) for _ in range(m)]
+    u, lines = random_coefficients(draw, m, p)
     G = [[_num((1 if draw(st.booleans()) else -1) * u(0.6, 1.8)) if i == j else _num(u(-0.5, 0.5))
           for j in range(m)] for i in range(m)]
-    lines = ["[parabolic]", f"theta = [{', '.join(theta)}]", f"F = {_matrix(F)}", f"Q0 = [{', '.join(Q0)}]",
-             "[hyperbolic]", f"lambda = [{', '.join(lam)}]", f"A = {_matrix(A)}"]
-    if p:
-        lines.append(f"Qplus = {_matrix([[_num(u(-1, 1)) for _ in range(m)] for _ in range(p)])}")
-        lines.append(f"Qminus = {_matrix([[_num(u(-1, 1)) for _ in range(p)] for _ in range(m)])}")
     lines += ["[coupling]", f"G3_2 = {_matrix(G)}"]
     s = 0.6
     blocks = {

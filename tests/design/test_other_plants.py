@@ -311,13 +311,10 @@ def _q(s: str) -> str:
     return f'"{s}"'
 
 
-@st.composite
-def random_plants(draw, n_plus: st.SearchStrategy[int]):  # type: ignore[no-untyped-def]
-    """A plant of the class in strict feedback form: smooth coefficients with the orderings of
-    Section II, small couplings in a random subset of the admissible blocks (no w'(1) in G_1, G_2),
-    a full invertible H_3^1 and a mu_c with alpha_c in [-3, -1]."""
-    m = draw(st.integers(1, 2))
-    p = draw(n_plus)
+def random_coefficients(draw, m: int, p: int):  # type: ignore[no-untyped-def]
+    """The plant-file lines of random smooth coefficients with the orderings of Section II (theta
+    and lambda strictly ordered, +-12 % variations), and the lattice sampler u(lo, hi) they used:
+    shared by the random plants of the state feedback and of the observer (test_observer.py)."""
     n = m + p
 
     def u(lo: float, hi: float) -> float:
@@ -342,14 +339,26 @@ def random_plants(draw, n_plus: st.SearchStrategy[int]):  # type: ignore[no-unty
     A = [[_q("0") if i == j else _q(f"{_num(u(-0.6, 0.6))} + {_num(u(-0.4, 0.4))}*z") for j in range(n)]
          for i in range(n)]
     Q0 = [_num(u(-0.5, 1.0)) for _ in range(m)]
-    # |diagonal| >= 0.6 > |off-diagonal| (m <= 2): invertible
-    H = [[_num((1 if draw(st.booleans()) else -1) * u(0.6, 1.8)) if i == j else _num(u(-0.5, 0.5))
-          for j in range(m)] for i in range(m)]
     lines = ["[parabolic]", f"theta = [{', '.join(theta)}]", f"F = {_matrix(F)}", f"Q0 = [{', '.join(Q0)}]",
              "[hyperbolic]", f"lambda = [{', '.join(lam)}]", f"A = {_matrix(A)}"]
     if p:
         lines.append(f"Qplus = {_matrix([[_num(u(-1, 1)) for _ in range(m)] for _ in range(p)])}")
         lines.append(f"Qminus = {_matrix([[_num(u(-1, 1)) for _ in range(p)] for _ in range(m)])}")
+    return u, lines
+
+
+@st.composite
+def random_plants(draw, n_plus: st.SearchStrategy[int]):  # type: ignore[no-untyped-def]
+    """A plant of the class in strict feedback form: smooth coefficients with the orderings of
+    Section II, small couplings in a random subset of the admissible blocks (no w'(1) in G_1, G_2),
+    a full invertible H_3^1 and a mu_c with alpha_c in [-3, -1]."""
+    m = draw(st.integers(1, 2))
+    p = draw(n_plus)
+    n = m + p
+    u, lines = random_coefficients(draw, m, p)
+    # |diagonal| >= 0.6 > |off-diagonal| (m <= 2): invertible
+    H = [[_num((1 if draw(st.booleans()) else -1) * u(0.6, 1.8)) if i == j else _num(u(-0.5, 0.5))
+          for j in range(m)] for i in range(m)]
     lines += ["[coupling]", f"H3_1 = {_matrix(H)}"]
     s = 0.6
     blocks = {

@@ -252,11 +252,53 @@ def _compose_lower(A: np.ndarray, K: np.ndarray) -> np.ndarray:
     return out
 
 
-def _compose_fredholm(A: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """X(z, zeta) = int_zeta^1 A(z, s) K(s, zeta) ds (trapezoid), K lower."""
-    n = A.shape[0] - 1
-    w = trapezoid_weights(n, upper=True) / n  # [zeta, s]: s >= zeta
-    return np.einsum("bs,asij,sbjk->abik", w, A, K)
+def _jump_levels(K: ObserverHyperbolicKernel, zeta: float) -> np.ndarray:
+    """The z at which the jump lines of K-bar cross the column zeta (each line runs monotonically
+    from (z_at_0, 0) to (1, 1)): where K-bar(., zeta) jumps."""
+    out = []
+    zz = np.linspace(0.0, 1.0, 401)
+    for jl in K.jump_lines:
+        v = np.asarray(jl.zeta(zz), dtype=float)
+        ok = np.isfinite(v)
+        if not np.any(ok):
+            continue
+        zs, vs = zz[ok], v[ok]
+        if vs[0] <= zeta <= vs[-1] and np.all(np.diff(vs) >= 0):
+            out.append(float(np.interp(zeta, vs, zs)))
+    return np.array(out)
+
+
+@dataclass(frozen=True)
+class _ColumnRules:
+    """Gauss rules for int_zeta^1 f(s) K-bar_-(s, zeta) ds at every grid column zeta, split where the
+    column crosses a jump line of K-bar (the trapezoid rule across those jumps is O(h), with a sign
+    that depends on where the line falls between nodes): nodes s, weights w times K-bar_-(s, zeta)
+    (``wK``, (S, n, m)) and the column each node belongs to (``owner``)."""
+
+    s: np.ndarray
+    wK: np.ndarray
+    owner: np.ndarray
+
+    @staticmethod
+    def build(kernels: ObserverKernels) -> _ColumnRules:
+        z = kernels.grid
+        K = kernels.K
+        rules = [_rule(float(zl), 1.0, _jump_levels(K, float(zl)), panels=16) if zl < 1.0 else (np.zeros(0), np.zeros(0))
+                 for zl in z]
+        sq = np.concatenate([r[0] for r in rules])
+        wq = np.concatenate([r[1] for r in rules])
+        col = np.concatenate([np.full(r[0].size, zl) for r, zl in zip(rules, z, strict=True)])
+        owner = np.concatenate([np.full(r[0].size, k) for k, r in enumerate(rules)])
+        return _ColumnRules(s=sq, wK=wq[:, None, None] * np.nan_to_num(K.K_bar(sq, col)), owner=owner)
+
+    def integrate(self, Hs: np.ndarray, columns: int) -> np.ndarray:
+        """sum over the nodes of column l of Hs[..., node, :, :] wK[node]: (..., columns, m, m)."""
+        terms = np.einsum("...sij,sjk->...sik", Hs, self.wK)
+        out = np.zeros(Hs.shape[:-3] + (columns,) + terms.shape[-2:])
+        cols = np.unique(self.owner)  # the nodes are grouped by column, in order
+        starts = np.searchsorted(self.owner, cols)
+        out[..., cols, :, :] = np.add.reduceat(terms, starts, axis=-3)
+        return out
 
 
 def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
@@ -278,13 +320,19 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
     Kb = kernels.K_bar_minus if needs_K else np.zeros((n1, n1, plant.n, m))  # (N+1, N+1, n, m)
     Kb1_plus = Kb[-1, :, m:, :]  # ^+K-bar_-(1, zeta): (N+1, p, m)
 
+    cache: dict[str, _ColumnRules] = {}
+
+    def rules() -> _ColumnRules:
+        if "r" not in cache:
+            cache["r"] = _ColumnRules.build(kernels)
+        return cache["r"]
+
     def integral_block(name: str, point: str) -> np.ndarray:
         """H-bar_{i,-}(zeta) of H_i^3 (integral) and H_i^2 (x_+(1)) after T-bar_x^{-1}."""
         out = np.zeros((n1, m, m))
         if plant.has(f"{name}_3"):
-            h3 = plant.block(f"{name}_3")(z)  # (N+1, m, n)
-            w = trapezoid_weights(n1 - 1, upper=True) / (n1 - 1)  # [zeta, s]
-            out += h3[:, :, :m] - np.einsum("bs,sij,sbjk->bik", w, h3, Kb)
+            h3fn = plant.block(f"{name}_3")
+            out += h3fn(z)[:, :, :m] - rules().integrate(np.asarray(h3fn(rules().s), dtype=float), n1)
         if plant.has(point):
             out -= np.einsum("ij,bjk->bik", plant.block(point).value(), Kb1_plus)
         return out
@@ -306,7 +354,9 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
         Vt += h14[:, :, :, :m] - _compose_lower(h14, Kb)
     if plant.has("H1_5"):
         h15 = plant.block("H1_5")(Zg, Sg)
-        Ft += h15[:, :, :, :m] - _compose_fredholm(h15, Kb)
+        r = rules()
+        H15s = np.asarray(plant.block("H1_5")(z[:, None], r.s[None, :]), dtype=float)  # (N+1, S, m, n)
+        Ft += h15[:, :, :, :m] - r.integrate(H15s, n1)
     if plant.has("H1_2"):
         Ft -= np.einsum("aij,bjk->abik", plant.block("H1_2")(z), Kb1_plus)
     low = (Sg <= Zg)[:, :, None, None]
