@@ -36,6 +36,7 @@ from ..kernels.hyperbolic import ObserverHyperbolicKernel, solve_observer_hyperb
 from ..kernels.parabolic import ObserverParabolicKernel, solve_observer_parabolic_kernel_for
 from ..kernels.volterra import inverse_parabolic_kernel, trapezoid_weights
 from ..plant import Plant, PlantError
+from ..simulate.observer import require_strict_feedforward
 from .target import mu_max
 
 __all__ = [
@@ -45,16 +46,6 @@ __all__ = [
     "observer_kernels",
     "require_strict_feedforward",
 ]
-
-
-def require_strict_feedforward(plant: Plant) -> None:
-    """Refuse a plant that is not in strict feedforward form (Definition 2), naming the condition."""
-    form = plant.strict_feedforward()
-    if not form.holds:
-        raise PlantError(
-            f"the observer needs strict feedforward form (Definition 2); fails: {form.reason()}",
-            key="coupling",
-        )
 
 
 # ----------------------------------------------------------------------------- grid helpers

@@ -55,10 +55,14 @@ def integrate_dae(
     dt: float,
     n_out: int,
     progress: Callable[[float], None] | None = None,
+    block_split: int | None = None,
 ) -> IntegrationResult:
     """Integrate from t = 0 to ``t_end`` with about ``dt`` and ``n_out`` equispaced outputs.
 
-    The step is shrunk so that the output times are hit exactly.
+    The step is shrunk so that the output times are hit exactly.  With ``block_split`` = s the
+    system must be block upper triangular (rows s.. free of the unknowns ..s, e.g. plant and
+    observer error (X, E)): every stage is then solved by block back-substitution with one LU per
+    diagonal block (:func:`_block_solver`), so the trailing block evolves exactly as it would alone.
     """
     if t_end <= 0:
         raise ValueError("t_end must be positive")
@@ -68,8 +72,11 @@ def integrate_dae(
     g = GAMMA
     M = sp.csc_matrix(M)
     A = sp.csr_matrix(A)
-    lu = spla.splu(sp.csc_matrix(M - g * h * A), permc_spec="COLAMD")
-    nnz = lu.L.nnz + lu.U.nnz
+    if block_split is None:
+        lu = spla.splu(sp.csc_matrix(M - g * h * A), permc_spec="COLAMD")
+        solve, nnz = lu.solve, lu.L.nnz + lu.U.nnz
+    else:
+        solve, nnz = _block_solver(sp.csr_matrix(M - g * h * A), block_split)
     t_out = np.linspace(0.0, t_end, n_intervals + 1)
     X_out = np.empty((n_intervals + 1, X0.size))
     X = X0.astype(float).copy()
@@ -82,12 +89,30 @@ def integrate_dae(
             for _ in range(steps_per_out):
                 MX = M @ X
                 r1 = r(t + g * h)
-                Y1 = lu.solve(MX + g * h * r1)
+                Y1 = solve(MX + g * h * r1)
                 F1 = A @ Y1 + r1
-                X = lu.solve(MX + (1 - g) * h * F1 + g * h * r(t + h))
+                X = solve(MX + (1 - g) * h * F1 + g * h * r(t + h))
                 step += 1
                 t = step * h
             X_out[k] = X
             if progress is not None:
                 progress(step / total)
     return IntegrationResult(t=t_out, X=X_out, dt=h, steps=total, factorisation_nnz=nnz)
+
+
+def _block_solver(S: sp.csr_matrix, split: int) -> tuple[Callable[[np.ndarray], np.ndarray], int]:
+    """Solve S y = b for S = [[S_xx, S_xe], [0, S_ee]] (split after ``split`` rows) by
+    back-substitution with one LU per diagonal block: y_e first, from its own block only (one
+    joint LU would mix rounding of the leading block into the trailing one through pivoting)."""
+    s = split
+    if S[s:, :s].nnz:
+        raise ValueError("the system is not block upper triangular (the trailing rows depend on the leading unknowns)")
+    lu_e = spla.splu(sp.csc_matrix(S[s:, s:]), permc_spec="COLAMD")
+    lu_x = spla.splu(sp.csc_matrix(S[:s, :s]), permc_spec="COLAMD")
+    S_xe = sp.csr_matrix(S[:s, s:])
+
+    def solve(b: np.ndarray) -> np.ndarray:
+        ye = lu_e.solve(b[s:])
+        return np.concatenate([lu_x.solve(b[:s] - S_xe @ ye), ye])
+
+    return solve, lu_e.L.nnz + lu_e.U.nnz + lu_x.L.nnz + lu_x.U.nnz

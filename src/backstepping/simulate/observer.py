@@ -78,12 +78,11 @@ from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from ..grids import UniformGrid
 from ..plant import Plant, PlantError
 from .feedback import GainFunction, feedback_matrix, hat_moments
-from .integrate import GAMMA, IntegrationResult, consistent_initial_state, integrate_dae
+from .integrate import IntegrationResult, consistent_initial_state, integrate_dae
 from .loop import SimulationOptions, SimulationResult, _default_dt
 from .system import DiscretePlant, discretise
 
@@ -680,45 +679,12 @@ def integrate_cascade(
     matrix M_E - gamma dt A_E (so E is integrated exactly as the error system alone, and a zero
     error stays exactly zero), then X with E known.  One joint LU would mix rounding of X into E
     through pivoting, which an unstable error system (zero gains) amplifies."""
-    if t_end <= 0:
-        raise ValueError("t_end must be positive")
     M, A = sp.csr_matrix(M), sp.csr_matrix(A)
-    s = split
-    if M[s:, :s].nnz or A[s:, :s].nnz:
+    if M[split:, :split].nnz or A[split:, :split].nnz:
         raise ValueError("the system is not block upper triangular (the rows of E depend on X)")
-    n_intervals = max(n_out - 1, 1)
-    steps_per_out = max(1, int(np.ceil(t_end / n_intervals / dt - 1e-9)))
-    h = t_end / (n_intervals * steps_per_out)
-    g = GAMMA
-    Mx, Mxe, Me = sp.csc_matrix(M[:s, :s]), sp.csr_matrix(M[:s, s:]), sp.csc_matrix(M[s:, s:])
-    Ax, Axe, Ae = sp.csr_matrix(A[:s, :s]), sp.csr_matrix(A[:s, s:]), sp.csr_matrix(A[s:, s:])
-    lu_e = spla.splu(sp.csc_matrix(Me - g * h * Ae), permc_spec="COLAMD")
-    lu_x = spla.splu(sp.csc_matrix(Mx - g * h * Ax), permc_spec="COLAMD")
-    Cxe = sp.csr_matrix(Mxe - g * h * Axe)
-    nnz = lu_e.L.nnz + lu_e.U.nnz + lu_x.L.nnz + lu_x.U.nnz
-
-    def solve(bx: np.ndarray, be: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ye = lu_e.solve(be)
-        return lu_x.solve(bx - Cxe @ ye), ye
-
-    t_out = np.linspace(0.0, t_end, n_intervals + 1)
-    Z_out = np.empty((n_intervals + 1, Z0.size))
-    X, E = Z0[:s].astype(float).copy(), Z0[s:].astype(float).copy()
-    Z_out[0] = Z0
-    total = n_intervals * steps_per_out
-    step = 0
-    with np.errstate(under="ignore"):  # decaying states underflow harmlessly
-        for k in range(1, n_intervals + 1):
-            for _ in range(steps_per_out):
-                MXx, MXe = Mx @ X + Mxe @ E, Me @ E
-                Y1x, Y1e = solve(MXx, MXe)
-                F1x, F1e = Ax @ Y1x + Axe @ Y1e, Ae @ Y1e
-                X, E = solve(MXx + (1 - g) * h * F1x, MXe + (1 - g) * h * F1e)
-                step += 1
-            Z_out[k, :s], Z_out[k, s:] = X, E
-            if progress is not None:
-                progress(step / total)
-    return IntegrationResult(t=t_out, X=Z_out, dt=h, steps=total, factorisation_nnz=nnz)
+    zero = np.zeros(Z0.size)
+    return integrate_dae(M, A, lambda t: zero, Z0, t_end=t_end, dt=dt, n_out=n_out, progress=progress,
+                         block_split=split)
 
 
 def _result(
