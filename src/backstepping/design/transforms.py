@@ -520,19 +520,10 @@ def _graded_end(levels: int = 40) -> np.ndarray:
     return 1.0 - 0.5 ** np.arange(1.0, levels + 1.0)
 
 
-@dataclass(frozen=True)
-class ObserverDecouplingTransform:
-    """eps_w = e~_w - int_0^1 N-bar(z, zeta) e~_-(zeta) dzeta of (obsfinaltraf) (e~_w on ``z``, e~_- on ``z_x``)."""
-
-    integral: GridIntegralOperator
-
-    @property
-    def z(self) -> np.ndarray:
-        return self.integral.z_out
-
-    def apply(self, e_tilde_w: np.ndarray, e_tilde_minus: np.ndarray) -> np.ndarray:
-        """e~_w (..., n_-, len(z)), e~_- (..., n_-, len(z_x)) -> eps_w (..., n_-, len(z))."""
-        return np.asarray(e_tilde_w, dtype=float) - self.integral.apply(e_tilde_minus)
+#: eps_w = e~_w - int_0^1 N-bar(z, zeta) e~_-(zeta) dzeta of (obsfinaltraf) has the form of the
+#: controller's decoupling (a function minus a Fredholm operator on the other grid): one class serves
+#: both, with apply(e~_w, e~_-).
+ObserverDecouplingTransform = DecouplingTransform
 
 
 def observer_decoupling_transform(design: object, z: np.ndarray, z_x: np.ndarray, *, gauss: int = 3,
