@@ -183,7 +183,6 @@ def observer_kernels(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverKern
             f"mu_max = {mm:.6g})",
             key="--mu-o",
         )
-    m = plant.n_minus
     z = np.linspace(0.0, 1.0, n + 1)
     P = solve_observer_parabolic_kernel_for(plant, mu_o=mu_o, n=n)
     K = solve_observer_hyperbolic_kernel_for(plant, n=n, columns="minus")
@@ -199,7 +198,6 @@ def observer_kernels(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverKern
     PbI = P.map(np.swapaxes(np.nan_to_num(Y_I.values), 0, 1), Zg, Sg)
     f = P.P_bar_at_1(z)
     M_w = -(f + _upper_integral(PbI, f))
-    _ = m
     return ObserverKernels(plant=plant, mu_o=float(mu_o), n=n, P=P, K=K, mu_max=mm, grid=z,
                            P_bar_values=Pb, P_bar_I_values=PbI, M_w=M_w)
 
@@ -359,17 +357,13 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
     n = n1 - 1
     Ft_total = Ft + np.einsum("as,asij,sbjk->abik", trapezoid_weights(n, upper=True) / n, PbI, Ft) if np.any(Ft) else Ft
     if np.any(Vt):
-        W = np.zeros_like(Vt)
-        for a in range(n1):
-            for b in range(n1):
-                lo = max(a, b)
-                if lo >= n:
-                    continue
-                wts = np.full(n1 - lo, 1.0 / n)
-                wts[[0, -1]] *= 0.5
-                W[a, b] = np.einsum("s,sij,sjk->ik", wts, PbI[a, lo:], Vt[lo:, b])
-        Ft_total = Ft_total + W
-    U = PbI * L[None, :, :, :] if np.any(L) else np.zeros((n1, n1, m, m))
+        # W(z_a, z_b) = int_{max(z_a, z_b)}^1 P-bar_I(z_a, s) V~(s, z_b) ds: the trapezoid weights of
+        # [z_b, 1] where b > a, of [z_a, 1] where b <= a
+        C = trapezoid_weights(n, upper=True) / n  # [start, s]
+        above = np.einsum("bs,asij,sbjk->abik", C, PbI, Vt)
+        below = np.einsum("as,asij,sbjk->abik", C, PbI, Vt)
+        Ft_total = Ft_total + np.where((Sg > Zg)[:, :, None, None], above, below)
+    U = np.zeros((n1, n1, m, m))
     if plant.has("H1_3"):
         U = np.einsum("abij,bjk->abik", PbI, L) * (Sg >= Zg)[:, :, None, None]
     if np.any(H3):
