@@ -9,7 +9,6 @@ error -8.309 on [1, 3] (0.12 % from alpha_o), the compensator's closed-loop norm
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import pytest
 

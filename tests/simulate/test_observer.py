@@ -508,7 +508,6 @@ def test_compensator_input_satisfies_the_plants_actuated_boundary_condition(
     cp = simulate_compensator(plant, gains=gains, k_w=k_w, k_x=k_x, t_end=1.0, options=OPTIONS)
     disc = discretise(plant, n_w=OPTIONS.n_w, n_x=OPTIONS.n_x)
     Mc, Ac = compensator_loop_matrices(disc, gains, k_w=k_w, k_x=k_x)
-    N = disc.size
     X = state(disc, cp.w, cp.x)
     Z = np.concatenate([X, X - state(disc, cp.w_hat, cp.x_hat)], axis=1)  # (X, E) coordinates
     # plant part of the closed loop: its rows of x_-(0) are plain ODE rows of (Mc, Ac)

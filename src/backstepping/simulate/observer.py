@@ -146,33 +146,25 @@ def zero_observer_gains(plant: Plant) -> ObserverGains:
 
 
 # --------------------------------------------------------------------------- forms
+def _refuse(report, what: str) -> None:  # type: ignore[no-untyped-def]
+    """Raise a PlantError naming the first failing block of a FormReport (nothing if it holds)."""
+    if report:
+        return
+    block = report.failures[0].replace("det ", "").split()[0]
+    raise PlantError(f"{what}; it fails: {report.reason()}", key=f"coupling.{block}")
+
+
 def require_strict_feedforward(plant: Plant) -> None:
     """Refuse a plant that is not in strict feedforward form (Definition 2), naming the failing condition.
 
     The observer (obs) has no G_1[w_hat], G_2[w_hat], G_3^1, G_3^3 terms; its error system (obse)
     closes only where these vanish, and needs det G_3^2 != 0 (full sensing)."""
-    report = plant.strict_feedforward()
-    if report:
-        return
-    first = report.failures[0]
-    block = first.replace("det ", "").split()[0]
-    raise PlantError(
-        f"the observer (obs) needs the strict feedforward form (Definition 2); it fails: {report.reason()}",
-        key=f"coupling.{block}",
-    )
+    _refuse(plant.strict_feedforward(), "the observer (obs) needs the strict feedforward form (Definition 2)")
 
 
 def require_compensator_form(plant: Plant) -> None:
     """Refuse a plant that violates Assumption 3 (strict feedback and strict feedforward form)."""
-    report = plant.compensator_form()
-    if report:
-        return
-    first = report.failures[0]
-    block = first.replace("det ", "").split()[0]
-    raise PlantError(
-        f"the observer-based compensator needs Assumption 3; it fails: {report.reason()}",
-        key=f"coupling.{block}",
-    )
+    _refuse(plant.compensator_form(), "the observer-based compensator needs Assumption 3")
 
 
 def _check_gains(disc: DiscretePlant, gains: ObserverGains) -> None:
