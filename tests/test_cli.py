@@ -1089,3 +1089,37 @@ def test_design_file_keeps_interior_singular_points_of_L(tmp_path: Path, capsys:
     disc = discretise(d.plant, n_w=24, n_x=96)
     e0, e1 = observer_injection(disc, d.gains), observer_injection(disc, back)
     assert np.max(np.abs(e1 - e0)) < 5e-3 * np.max(np.abs(e0))
+
+
+def test_design_file_keeps_interior_singular_points_of_k_x(tmp_path: Path) -> None:
+    """An H_3^1 with an entry above the diagonal gives k_x a term c (b - zeta)^{-1/2} inside (0, 1):
+    the design file keeps it (``k_x_singular_points``) and the gains read back feed back the same
+    as the design's (before, the term was dropped silently)."""
+    from backstepping.design.export import gains_from_design
+    from backstepping.design.state_feedback import design_state_feedback
+    from backstepping.plantfile import loads_plant
+    from backstepping.simulate.feedback import feedback_matrix
+    from backstepping.simulate.system import discretise
+
+    from .design.test_other_plants import PLANT_2X1_UPPER
+
+    plant_file = tmp_path / "p.toml"
+    plant_file.write_text(PLANT_2X1_UPPER)
+    out = tmp_path / "d.nc"
+    assert main(["design", str(plant_file), "--mu-c", "3", "--out", str(out), "--n", "60"]) == 0
+    d = results.read_design(out)
+    assert "k_x_singular_points" in d.variables
+    _, kx_back = gains_from_design(d.z, d["k_w"], d["k_x"], d["k_x_singular"], d["k_x_singular_points"])
+    design = design_state_feedback(loads_plant(PLANT_2X1_UPPER), mu_c=3.0, n=60)
+    (b0, c0), = design.k_x.singular_points
+    (b1, c1), = kx_back.singular_points
+    assert b0 == b1 and np.array_equal(c0, c1) and np.any(c0)
+    disc = discretise(design.plant, n_w=24, n_x=96)
+    K0 = feedback_matrix(disc, k_w=design.k_w, k_x=design.k_x).toarray()
+    K1 = feedback_matrix(disc, k_w=design.k_w, k_x=kx_back).toarray()
+    # the file's P1 reading of the bounded part differs at the jumps only (O(h) in L1): measured
+    # 2.4e-2 of max |K0|; without the singular points 0.19
+    assert np.max(np.abs(K1 - K0)) < 0.05 * np.max(np.abs(K0))
+    no_points = feedback_matrix(disc, k_w=design.k_w, k_x=gains_from_design(
+        d.z, d["k_w"], d["k_x"], d["k_x_singular"])[1]).toarray()
+    assert np.max(np.abs(no_points - K0)) > 2 * np.max(np.abs(K1 - K0))

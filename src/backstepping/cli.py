@@ -422,7 +422,8 @@ def _gains_from_file(args: argparse.Namespace, plant: Plant, *, feedback: bool, 
             raise UsageError("--design", f"{args.design}: k_x is {d['k_x'].shape[0]} x {d['k_x'].shape[1]}, "
                              f"the plant needs n_- x n = {m} x {n} (a design of another plant)")
         sing = d["k_x_singular"] if "k_x_singular" in d.variables else None
-        g.k_w, g.k_x = gains_from_design(d.z, d["k_w"], d["k_x"], sing)
+        pts = d["k_x_singular_points"] if "k_x_singular_points" in d.variables else None
+        g.k_w, g.k_x = gains_from_design(d.z, d["k_w"], d["k_x"], sing, pts)
         g.attrs.update(mu_c=_attr(d.attrs, "mu_c"), alpha_c=_attr(d.attrs, "alpha_c"))
     if observer:
         from .design.export import OBSERVER_GAIN_VARIABLES, observer_gains_from_file

@@ -76,12 +76,24 @@ def state_feedback_variables(design) -> dict[str, DesignVariable]:  # type: igno
         kx[-1] = np.nan
     out["k_x"] = DesignVariable(values=fn(kx), args=("zeta",), long_name="gain k_x of (sff1), (sfb2) (regular part)")
     out["k_x_singular"] = DesignVariable(values=sing, args=(), long_name="coefficient of (1 - zeta)^(-1/2) in k_x")
+    points = tuple(design.k_x.singular_points)
+    if points:
+        # interior singular terms c_k (b_k - zeta)^{-1/2} [zeta < b_k] (an H_3^1 with entries above the
+        # diagonal): one row per point, [b_k, c_k flattened row-major (n_- x n)]
+        m_, n_ = kx.shape[1:]
+        table = np.array([[float(b)] + list(np.asarray(c, dtype=float).ravel()) for b, c in points])
+        out["k_x_singular_points"] = DesignVariable(
+            values=table, args=(),
+            long_name=f"interior singular terms of k_x: row k = [b_k, c_k (n_- x n = {m_} x {n_}, row-major)], "
+            "k_x += c_k (b_k - zeta)^(-1/2) for zeta < b_k")
     return out
 
 
-def gains_from_design(zeta: np.ndarray, k_w: np.ndarray, k_x: np.ndarray, k_x_singular: np.ndarray | None) -> tuple[GainFunction, GainFunction]:
-    """Gains from design-file arrays (k_w: (m, m, Z), k_x: (m, n, Z)); a NaN end value is
-    replaced by the linear extrapolation of the two before it."""
+def gains_from_design(zeta: np.ndarray, k_w: np.ndarray, k_x: np.ndarray, k_x_singular: np.ndarray | None,
+                      k_x_singular_points: np.ndarray | None = None) -> tuple[GainFunction, GainFunction]:
+    """Gains from design-file arrays (k_w: (m, m, Z), k_x: (m, n, Z), the table ``k_x_singular_points``
+    of rows [b, c (m x n)]); a NaN end value is replaced by the linear extrapolation of the two
+    before it."""
     kw = np.moveaxis(np.asarray(k_w, dtype=float), -1, 0)
     kx = np.moveaxis(np.asarray(k_x, dtype=float), -1, 0)
     for a in (kw, kx):
@@ -89,7 +101,15 @@ def gains_from_design(zeta: np.ndarray, k_w: np.ndarray, k_x: np.ndarray, k_x_si
             a[-1] = 2 * a[-2] - a[-3]
         if not np.all(np.isfinite(a)):
             raise ValueError("the design file's gains are not finite")
-    return GainFunction(np.asarray(zeta, dtype=float), kw), GainFunction(np.asarray(zeta, dtype=float), kx, singular=k_x_singular)
+    points: list[tuple[float, np.ndarray]] = []
+    if k_x_singular_points is not None:
+        table = np.asarray(k_x_singular_points, dtype=float)
+        m, n = kx.shape[1:]
+        if table.ndim != 2 or table.shape[1] != 1 + m * n or not np.all(np.isfinite(table)):
+            raise ValueError(f"the design file's k_x_singular_points must be finite rows [b, {m} x {n} coefficients]")
+        points = [(float(row[0]), row[1:].reshape(m, n)) for row in table]
+    return GainFunction(np.asarray(zeta, dtype=float), kw), GainFunction(
+        np.asarray(zeta, dtype=float), kx, singular=k_x_singular, singular_points=tuple(points))
 
 
 # ------------------------------------------------------------------------------- observer
