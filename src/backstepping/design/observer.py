@@ -34,7 +34,7 @@ import numpy as np
 
 from ..kernels.hyperbolic import ObserverHyperbolicKernel, solve_observer_hyperbolic_kernel_for
 from ..kernels.parabolic import ObserverParabolicKernel, solve_observer_parabolic_kernel_for
-from ..kernels.volterra import inverse_parabolic_kernel, trapezoid_weights
+from ..kernels.volterra import inverse_parabolic_kernel, trapezoid_weights, volterra_apply
 from ..plant import Plant, PlantError
 from ..simulate.observer import require_strict_feedforward
 from .target import mu_max
@@ -54,41 +54,6 @@ def _interp_fn(z: np.ndarray, values: np.ndarray) -> Callable[[np.ndarray], np.n
     from .state_feedback import _cubic_grid_function
 
     return _cubic_grid_function(z, values)  # type: ignore[no-any-return]
-
-
-def _upper_integral(K: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """int_{z_k}^1 K(z_k, s) f(s) ds on the uniform grid (trapezoid): K (N+1, N+1, r, q), f (N+1, q, c)."""
-    n = K.shape[0] - 1
-    w = trapezoid_weights(n, upper=True) / n
-    return np.einsum("ab,abij,bjk->aik", w, K, f)
-
-
-def _lower_integral(K: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """int_0^{z_k} K(z_k, s) f(s) ds on the uniform grid (trapezoid)."""
-    n = K.shape[0] - 1
-    w = trapezoid_weights(n) / n
-    return np.einsum("ab,abij,bjk->aik", w, K, f)
-
-
-def _full_integral(f: np.ndarray) -> np.ndarray:
-    """int_0^1 f(s) ds over axis 0 (trapezoid)."""
-    n = f.shape[0] - 1
-    w = np.full(n + 1, 1.0 / n)
-    w[[0, -1]] *= 0.5
-    return np.tensordot(w, f, axes=(0, 0))
-
-
-def _by_unique(fun: Callable[[np.ndarray], np.ndarray]) -> Callable[[np.ndarray], np.ndarray]:
-    """f(x) for an array x through its distinct values (the solvers evaluate 1-D data on 2-D
-    broadcast grids; the kernel traces behind A-bar_0 are costly to evaluate point by point)."""
-
-    def g(x: np.ndarray) -> np.ndarray:
-        x = np.asarray(x, dtype=float)
-        u, inv = np.unique(x.ravel(), return_inverse=True)
-        v = np.asarray(fun(u), dtype=float)
-        return v[inv].reshape(x.shape + v.shape[1:])
-
-    return g
 
 
 def _smoothstep_rule(lo: float, hi: float, panels: int, order: int = 8) -> tuple[np.ndarray, np.ndarray]:
@@ -156,6 +121,11 @@ class ObserverKernels:
         out.setflags(write=False)
         return out
 
+    @cached_property
+    def column_rules(self) -> _ColumnRules:
+        """The jump-aware rules of int_zeta^1 f(s) K-bar_-(s, zeta) ds at the grid columns (built once)."""
+        return _ColumnRules.build(self)
+
     @property
     def alpha_o(self) -> float:
         """alpha_o = mu-bar_max - mu_o (Theorem 2); mu-bar_max = mu_max (same spectrum, target.py)."""
@@ -163,11 +133,11 @@ class ObserverKernels:
 
     def T_w(self, f: np.ndarray) -> np.ndarray:
         """T-bar_w[f] = f + int_z^1 P-bar_I(z, s) f(s) ds on the grid, f (N+1, m, c)."""
-        return f + _upper_integral(self.P_bar_I_values, f)
+        return f + volterra_apply(self.P_bar_I_values, f, upper=True)
 
     def T_w_inverse(self, f: np.ndarray) -> np.ndarray:
         """T-bar_w^{-1}[f] = f - int_z^1 P-bar(z, s) f(s) ds on the grid, f (N+1, m, c)."""
-        return f - _upper_integral(self.P_bar_values, f)
+        return f - volterra_apply(self.P_bar_values, f, upper=True)
 
 
 def observer_kernels(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverKernels:
@@ -197,7 +167,7 @@ def observer_kernels(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverKern
     Pb = P.map(np.swapaxes(Yv, 0, 1), Zg, Sg)
     PbI = P.map(np.swapaxes(np.nan_to_num(Y_I.values), 0, 1), Zg, Sg)
     f = P.P_bar_at_1(z)
-    M_w = -(f + _upper_integral(PbI, f))
+    M_w = -(f + volterra_apply(PbI, f, upper=True))
     return ObserverKernels(plant=plant, mu_o=float(mu_o), n=n, P=P, K=K, mu_max=mm, grid=z,
                            P_bar_values=Pb, P_bar_I_values=PbI, M_w=M_w)
 
@@ -220,10 +190,6 @@ class ObserverCouplings:
     F: np.ndarray
     H2: np.ndarray
     H3: np.ndarray
-
-    @property
-    def any_distributed(self) -> bool:
-        return bool(np.any(self.L) or np.any(self.V) or np.any(self.U) or np.any(self.F))
 
 
 def _compose_lower(A: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -305,23 +271,19 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
     n1 = z.size
     m = plant.n_minus
     Zg, Sg = np.meshgrid(z, z, indexing="ij")
-    needs_K = any(plant.has(b) for b in ("H1_2", "H1_3", "H1_4", "H1_5", "H2_2", "H2_3", "H3_2", "H3_3"))
-    Kb = kernels.K_bar_minus if needs_K else np.zeros((n1, n1, plant.n, m))  # (N+1, N+1, n, m)
-    Kb1_plus = Kb[-1, :, m:, :]  # ^+K-bar_-(1, zeta): (N+1, p, m)
-
-    cache: dict[str, _ColumnRules] = {}
-
-    def rules() -> _ColumnRules:
-        if "r" not in cache:
-            cache["r"] = _ColumnRules.build(kernels)
-        return cache["r"]
+    # the K-bar samples on the whole grid only for the local and Volterra terms; its trace at z = 1
+    # for the x_+(1) terms
+    needs_K = plant.has("H1_3") or plant.has("H1_4")
+    Kb = kernels.K_bar_minus if needs_K else None  # (N+1, N+1, n, m)
+    Kb1_plus = np.nan_to_num(kernels.K.K_bar(np.ones_like(z), z))[:, m:, :]  # ^+K-bar_-(1, zeta): (N+1, p, m)
+    rules = kernels.column_rules
 
     def integral_block(name: str, point: str) -> np.ndarray:
         """H-bar_{i,-}(zeta) of H_i^3 (integral) and H_i^2 (x_+(1)) after T-bar_x^{-1}."""
         out = np.zeros((n1, m, m))
         if plant.has(f"{name}_3"):
             h3fn = plant.block(f"{name}_3")
-            out += h3fn(z)[:, :, :m] - rules().integrate(np.asarray(h3fn(rules().s), dtype=float), n1)
+            out += h3fn(z)[:, :, :m] - rules.integrate(np.asarray(h3fn(rules.s), dtype=float), n1)
         if plant.has(point):
             out -= np.einsum("ij,bjk->bik", plant.block(point).value(), Kb1_plus)
         return out
@@ -343,9 +305,8 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
         Vt += h14[:, :, :, :m] - _compose_lower(h14, Kb)
     if plant.has("H1_5"):
         h15 = plant.block("H1_5")(Zg, Sg)
-        r = rules()
-        H15s = np.asarray(plant.block("H1_5")(z[:, None], r.s[None, :]), dtype=float)  # (N+1, S, m, n)
-        Ft += h15[:, :, :, :m] - r.integrate(H15s, n1)
+        H15s = np.asarray(plant.block("H1_5")(z[:, None], rules.s[None, :]), dtype=float)  # (N+1, S, m, n)
+        Ft += h15[:, :, :, :m] - rules.integrate(H15s, n1)
     if plant.has("H1_2"):
         Ft -= np.einsum("aij,bjk->abik", plant.block("H1_2")(z), Kb1_plus)
     low = (Sg <= Zg)[:, :, None, None]
@@ -398,11 +359,7 @@ def observer_decoupling_equations(kernels: ObserverKernels, couplings: ObserverC
     z = kernels.grid
     G32 = plant.block("G3_2").value()
     G32inv = np.linalg.inv(G32)
-    lam = [f for f in plant.lam[:m]]
-
-    def lam_at(s: np.ndarray) -> np.ndarray:
-        s = np.asarray(s, dtype=float)
-        return np.stack([np.broadcast_to(np.asarray(f(z=s), dtype=float), s.shape) for f in lam], axis=-1)
+    lam = plant.lam[:m]
 
     def th_at(s: np.ndarray) -> np.ndarray:
         return np.asarray(plant.Theta(s), dtype=float)
@@ -453,7 +410,7 @@ def observer_decoupling_equations(kernels: ObserverKernels, couplings: ObserverC
         def g(zz: np.ndarray, ss: np.ndarray) -> np.ndarray:
             zz, ss = np.broadcast_arrays(np.asarray(zz, dtype=float), np.asarray(ss, dtype=float))
             v = np.swapaxes(fun(ss, 1.0 - zz), -1, -2)
-            return -lam_at(1.0 - zz)[..., :, None] * v / th_at(ss)[..., None, :]
+            return -_lam_minus(plant, 1.0 - zz)[..., :, None] * v / th_at(ss)[..., None, :]
         return g
 
     R_full = mapped(bar_source)
@@ -466,7 +423,7 @@ def observer_decoupling_equations(kernels: ObserverKernels, couplings: ObserverC
 
         def delta(s: np.ndarray) -> np.ndarray:  # C(z) of C(z) delta(zeta - 1 + z): +Lambda(1-z) L^T(1-z) Theta^{-1}(1-z)
             s = np.asarray(s, dtype=float)
-            return lam_at(1.0 - s)[..., :, None] * np.swapaxes(Lfn(1.0 - s), -1, -2) / th_at(1.0 - s)[..., None, :]
+            return _lam_minus(plant, 1.0 - s)[..., :, None] * np.swapaxes(Lfn(1.0 - s), -1, -2) / th_at(1.0 - s)[..., None, :]
 
     def N0(s: np.ndarray) -> np.ndarray:
         s = np.asarray(s, dtype=float)
@@ -475,7 +432,7 @@ def observer_decoupling_equations(kernels: ObserverKernels, couplings: ObserverC
     def boundary(fn: Callable[[np.ndarray], np.ndarray] | None) -> Callable[[np.ndarray], np.ndarray] | None:
         if fn is None:
             return None
-        return lambda s: lam_at(1.0 - np.asarray(s, dtype=float))[..., :, None] * np.swapaxes(fn(1.0 - np.asarray(s, dtype=float)), -1, -2)
+        return lambda s: _lam_minus(plant, 1.0 - np.asarray(s, dtype=float))[..., :, None] * np.swapaxes(fn(1.0 - np.asarray(s, dtype=float)), -1, -2)
 
     lam_check = [(lambda s, f=f: f(z=1.0 - np.asarray(s, dtype=float))) for f in lam]
     return solve_decoupling(
@@ -542,7 +499,7 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesig
     from ..kernels.cascade import solve_observer_cascade_kernel
     from ..simulate.feedback import GainFunction
     from ..simulate.observer import ObserverGains
-    from .state_feedback import _one_sided_limit
+    from .state_feedback import _one_sided_limit, _positional
 
     kernels = observer_kernels(plant, mu_o=mu_o, n=n)
     couplings = observer_couplings(kernels)
@@ -574,7 +531,7 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesig
         out -= np.einsum("ij,...jk->...ik", G32, c.T * fac[..., None, :])
         return out
 
-    Q = solve_observer_cascade_kernel(lam_minus=[(lambda s, f=f: f(z=np.asarray(s, dtype=float))) for f in plant.lam[:m]],
+    Q = solve_observer_cascade_kernel(lam_minus=_positional(plant.lam[:m]),
                                       gamma_bar_reg=gamma_reg, gamma_bar_sing=gamma_sing, n=n)
     # ^-L~(z) = -Q-bar(z, 0) Lambda^-(0) (obsg2a) = -Lambda^-(z) Y^T(1, 1 - z): singular part
     # c_L z^{-1/2}, c_L[i, j] = -lambda_i(0) c_Y[j, i] for the diagonal-type entries of the mirror
