@@ -79,35 +79,10 @@ from backstepping.design import state_feedback as sf
 from backstepping.design.state_feedback import design_state_feedback
 from backstepping.plantfile import loads_plant
 
+from .test_other_plants import PLANT_1X1  # n_- = n_+ = 1; G_1^5, G_2^3, G_3^{1,2,3}
+
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 NS = (50, 100, 200)
-
-#: the 1x1 plant of tests/design/test_other_plants.py (n_- = n_+ = 1; G_1^5, G_2^3, G_3^{1,2,3})
-PLANT_1X1 = """
-name = "n_- = 1, n_+ = 1"
-[parabolic]
-theta = ["1 + z/2 + 0.1*sin(3*z)"]
-F = [["2 + sin(pi*z)"]]
-Q0 = [-0.5]
-[hyperbolic]
-lambda = ["3 + z", "-2 - sin(z)"]
-A = [["0", "0.5*cos(z)"], ["1 - z", "0"]]
-Qplus = [[0.7]]
-Qminus = [[0.5]]
-[coupling]
-H3_1 = [[2]]
-G1_1 = [["z*(1-z)"], ["exp(-z)"]]
-G1_3 = [["sin(pi*z)"], ["1/2"]]
-G1_5 = [["z*zeta"], ["cos(z - zeta)"]]
-G2_1 = [[0.5]]
-G2_3 = [["1 + zeta"]]
-G3_1 = [[0.3]]
-G3_2 = [[1]]
-G3_3 = [["zeta^2"]]
-[initial]
-w = ["cos(pi*z/2)"]
-x = ["sin(pi*z)", "1 - z"]
-"""
 
 MU_C = {"example1": 3.0, "1x1": 2.0}
 SEEDS = {"example1": 20261218, "1x1": 4}
