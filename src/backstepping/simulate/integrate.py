@@ -15,7 +15,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["IntegrationResult", "integrate_dae", "consistent_initial_state", "GAMMA"]
+__all__ = ["IntegrationResult", "integrate_dae", "consistent_initial_state", "pure_algebraic_rows", "GAMMA"]
 
 GAMMA = 1.0 - 1.0 / np.sqrt(2.0)
 
@@ -29,6 +29,12 @@ class IntegrationResult:
     dt: float
     steps: int
     factorisation_nnz: int
+
+
+def pure_algebraic_rows(M: sp.spmatrix) -> np.ndarray:
+    """Mask of the rows of M that are zero (purely algebraic rows: no mass term, not even one of the
+    consistent flux w'(1) written through other unknowns' derivatives)."""
+    return np.asarray(abs(sp.csr_matrix(M)).sum(axis=1)).ravel() == 0
 
 
 def consistent_initial_state(A: sp.csr_matrix, algebraic: np.ndarray, X0: np.ndarray, r0: np.ndarray) -> np.ndarray:

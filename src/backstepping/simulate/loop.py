@@ -9,7 +9,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..plant import Plant
-from .integrate import consistent_initial_state, integrate_dae
+from .integrate import consistent_initial_state, integrate_dae, pure_algebraic_rows
 from .feedback import GainFunction, close_loop, feedback_matrix
 from .system import DiscretePlant, Forcing, discretise
 
@@ -101,7 +101,7 @@ def simulate_discrete(
     X0 = disc.initial_state() if X0 is None else np.asarray(X0, dtype=float)
     # project only the purely algebraic rows; a boundary row that carries the mass term of the
     # flux w'(1) (G3_2, G2_2 with H_3 != 0) keeps the given initial value
-    pure = disc.algebraic & (np.asarray(abs(sp.csr_matrix(M)).sum(axis=1)).ravel() == 0)
+    pure = disc.algebraic & pure_algebraic_rows(M)
     X0 = consistent_initial_state(A, pure, X0, r(0.0))
     res = integrate_dae(M, A, r, X0, t_end=t_end, dt=dt, n_out=n_out, progress=progress)
     w, x = disc.split(res.X)

@@ -82,7 +82,7 @@ import scipy.sparse as sp
 from ..grids import UniformGrid
 from ..plant import Plant, PlantError
 from .feedback import GainFunction, feedback_matrix, hat_moments
-from .integrate import IntegrationResult, consistent_initial_state, integrate_dae
+from .integrate import IntegrationResult, consistent_initial_state, integrate_dae, pure_algebraic_rows
 from .loop import SimulationOptions, SimulationResult, _default_dt
 from .system import DiscretePlant, discretise
 
@@ -573,10 +573,6 @@ def _estimate(disc: DiscretePlant, w_hat0: InitialEstimate, x_hat0: InitialEstim
     return disc.join(nodal(w_hat0, disc.grid_w, disc.m, "w_hat0"), nodal(x_hat0, disc.grid_x, disc.n, "x_hat0"))
 
 
-def _pure_algebraic(M: sp.csr_matrix) -> np.ndarray:
-    return np.asarray(abs(sp.csr_matrix(M)).sum(axis=1)).ravel() == 0
-
-
 def _plain_differential(M: sp.csr_matrix) -> np.ndarray:
     """Mask of the unknowns c whose row of M is the unit row e_c (their derivative is explicit: (A Z)_c)."""
     M = sp.csr_matrix(M)
@@ -641,8 +637,8 @@ def _initial_state(
     E0 = X0 - _estimate(disc, w_hat0, x_hat0)
     if loop is None:
         Me, Ae = observer_error_system(disc, gains)
-        X0 = consistent_initial_state(disc.A, _pure_algebraic(disc.M), X0, r0[:N])
-        E0 = consistent_initial_state(Ae, _pure_algebraic(Me), E0, np.zeros(N))
+        X0 = consistent_initial_state(disc.A, pure_algebraic_rows(disc.M), X0, r0[:N])
+        E0 = consistent_initial_state(Ae, pure_algebraic_rows(Me), E0, np.zeros(N))
         Z0 = np.concatenate([X0, E0])
     else:
         Mc, Ac = loop
