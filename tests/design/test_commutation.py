@@ -395,7 +395,7 @@ class CouplingReader:
         self.z = k.grid
         self.J = sf._coupling_jump(k)
         Z, S = np.meshgrid(self.z, self.z, indexing="ij")
-        Vc = self.c.V if self.J is None else self.c.V - self.J(Z, S) * (S <= Z)[:, :, None, None]
+        Vc = self.c.V if self.J is None else self.c.V - self.J(Z, S, nodes=True) * (S <= Z)[:, :, None, None]
         self.V = sf._lower_kernel(self.z, Vc) if np.any(self.c.V) else None
         self.F = sf._grid_kernel(self.z, self.c.F) if np.any(self.c.F) else None
         self.lines = list(k.K.jump_lines)

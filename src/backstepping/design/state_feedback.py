@@ -415,6 +415,15 @@ def _coupling_jump(kernels: ControllerKernels):  # type: ignore[no-untyped-def]
     ^-G~_1^4 contains -^-K(z, zeta) G_1^3(zeta); across a jump line zeta = zeta*(z) of K_{a,c}
     it jumps by -[K_{a,c}](z) (G_1^3)_{c,.}(zeta), [K] = K(z, zeta*+) - K(z, zeta*-).  J is that
     step, zero below the line (and on it: the grid samples take the value from below).
+
+    On the diagonal zeta = z (the moving line of (Ke:fs), where the solver reads the jump [R] of
+    the source) J is the limit from inside the triangle: every jump line runs strictly below the
+    diagonal for z > 0 (zeta*(z) < z), so that limit is the value above all lines, at z = 0 too.
+    (Read there as the value on the line, J(0, 0) = 0 while J(0+, 0+) = -[K](0) G_1^3(0): the
+    kink amplitude of the moving line jumped at z = 0, and its z-derivative, a finite difference,
+    put an n-independent O(1) error into N at z = 0+: ``docs/methods-decoupling.md``, "The origin
+    of the moving line".)  ``nodes=True`` gives the grid-sample convention instead (a node on a
+    line, the origin included, holds the value from below).
     """
     plant = kernels.plant
     if not plant.has("G1_3"):
@@ -435,12 +444,13 @@ def _coupling_jump(kernels: ControllerKernels):  # type: ignore[no-untyped-def]
         return None
     tol = 1e-9 / kernels.n
 
-    def J(zz: np.ndarray, zeta: np.ndarray) -> np.ndarray:
+    def J(zz: np.ndarray, zeta: np.ndarray, *, nodes: bool = False) -> np.ndarray:
         zz, zeta = np.broadcast_arrays(np.asarray(zz, dtype=float), np.asarray(zeta, dtype=float))
         L = G13(np.clip(zeta, 0.0, 1.0))  # (..., n, m)
         out = np.zeros(zz.shape + (m, m))
+        diagonal = np.zeros(zz.shape, dtype=bool) if nodes else zeta >= zz
         for a, col, pos, amp in parts:
-            above = zeta > np.asarray(pos(np.clip(zz, 0.0, 1.0))) + tol
+            above = (zeta > np.asarray(pos(np.clip(zz, 0.0, 1.0))) + tol) | diagonal
             out[..., a, :] -= np.where(above, amp(zz), 0.0)[..., None] * L[..., col, :]
         return out
 
@@ -471,7 +481,7 @@ def decoupling_equations(kernels: ControllerKernels, couplings, *, n: int | None
     Vc = couplings.V
     if J is not None:
         Zg, Sg = np.meshgrid(z, z, indexing="ij")
-        Vc = Vc - J(Zg, Sg) * (Sg <= Zg)[:, :, None, None]
+        Vc = Vc - J(Zg, Sg, nodes=True) * (Sg <= Zg)[:, :, None, None]
     Vfn = _lower_kernel(z, Vc)
 
     def V(a: np.ndarray, b: np.ndarray) -> np.ndarray:
