@@ -383,6 +383,7 @@ class StateFeedbackDesign:
     gamma_sing: np.ndarray
     k_w: object  # GainFunction
     k_x: object  # GainFunction
+    verification: object = None  # SpectrumVerification of the closed loop (None: not verified)
 
     @property
     def plant(self) -> Plant:
@@ -514,10 +515,16 @@ def decoupling_equations(kernels: ControllerKernels, couplings, *, n: int | None
 
 
 def design_state_feedback(
-    plant: Plant, *, mu_c: float, n: int = 200, inverse_hyperbolic: bool = False
+    plant: Plant, *, mu_c: float, n: int = 200, inverse_hyperbolic: bool = False, verify: bool = True
 ) -> StateFeedbackDesign:
-    """The whole state feedback of Section III: (app:k1), (Ke:fs), (app:k2), then (sff1), (sfb2)."""
+    """The whole state feedback of Section III: (app:k1), (Ke:fs), (app:k2), then (sff1), (sfb2).
+
+    With ``verify`` the design checks itself: the rightmost eigenvalues of the closed loop with
+    these gains, on the simulator's discretisation, against the target spectrum of Theorem 1
+    (:func:`~backstepping.design.verification.verify_state_feedback`; ``design.verification``).
+    A failed check is reported there, not raised: the design can be inspected."""
     from ..kernels.cascade import solve_cascade_kernel
+    from .verification import verify_state_feedback
 
     kernels = controller_kernels(plant, mu_c=mu_c, n=n, inverse_hyperbolic=inverse_hyperbolic)
     couplings = transformed_couplings(kernels)
@@ -538,8 +545,10 @@ def design_state_feedback(
     gamma_sing = N.flux_singular_coefficient @ H31
     Q = solve_cascade_kernel(lam_minus=_positional(plant.lam[:m]), gamma_reg=gamma_reg, gamma_sing=gamma_sing, n=n)
     k_w, k_x = feedback_gains(kernels, N, Q)
+    verification = verify_state_feedback(plant, mu_c=mu_c, k_w=k_w, k_x=k_x) if verify else None
     return StateFeedbackDesign(
-        kernels=kernels, couplings=couplings, N=N, Q=Q, gamma_sing=gamma_sing, k_w=k_w, k_x=k_x
+        kernels=kernels, couplings=couplings, N=N, Q=Q, gamma_sing=gamma_sing, k_w=k_w, k_x=k_x,
+        verification=verification,
     )
 
 

@@ -1,0 +1,215 @@
+"""Every design checks itself against its target spectrum (Theorems 1 and 2).
+
+A wrong gain looks exactly like a right one until the loop is closed.  So each design closes its
+loop, on a discretisation that shares no code with the kernel solvers (the simulator's P1 FEM +
+upwind FD DAE of :func:`~backstepping.simulate.system.discretise`), and compares the rightmost
+eigenvalues with the target spectrum:
+
+* state feedback: the closed loop (plant) + (sff1), (sfb2) is equivalent to (plantttf), whose
+  spectrum is the union of the Sturm-Liouville spectra of theta_i d^2/dz^2 (w'(0) = 0, w(1) = 0)
+  shifted by -mu_c (the transport parts vanish in finite time); its rightmost point is
+  alpha_c = mu_max - mu_c;
+* observer: the error system (obse) with the gains (obsgain1), (obsgain2) is equivalent to the
+  target (obset3), the same union shifted by -mu_o (alpha_o = mu_max - mu_o).
+
+How.  The finite eigenvalues of the pencil (A, M) of the closed loop (the error system) are found
+by shift-invert Arnoldi (one sparse LU per shift; ARPACK on (A - sigma M)^{-1} M) at shifts to the
+right of the target eigenvalues: O(N) work, some tens of milliseconds where a dense QZ of the same
+pencil takes seconds.  The parabolic grid's O(h_w^2)
+eigenvalue error is removed by Richardson extrapolation over n_w and 2 n_w (``VERIFY_N_W``); the
+hyperbolic grid (``VERIFY_N_X``) resolves the transport well enough that its spurious modes (the
+discrete transport does not vanish in finite time) stay far to the left of the targets compared.
+
+Pass criterion: each target eigenvalue t_k with |t_k| <= ``COMPARE_SPAN`` |t_1| (of the three
+reported) has a discrete eigenvalue within ``tolerance * |t_k|``, and no discrete eigenvalue found
+lies to the right of t_1 + tolerance * |t_1|.  ``relative_error`` is the largest of those relative
+distances.
+The default tolerance (``VERIFY_TOLERANCE``) is set from measurements (``docs/verification.md``,
+``benchmarks/random_plants.py``): designs that are right verify to about 1e-3 at the default kernel
+grid, the failures this check exists for were 4 % to 12 % off.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ..plant import Plant
+from .target import target_eigenvalues
+
+__all__ = [
+    "SpectrumVerification",
+    "VERIFY_TOLERANCE",
+    "pencil_eigenvalues_near",
+    "verify_observer",
+    "verify_state_feedback",
+]
+
+#: relative tolerance of the spectrum check (measured: ``docs/verification.md``)
+VERIFY_TOLERANCE = 5e-3
+#: the Richardson pair of parabolic grids and the hyperbolic grid of the check
+VERIFY_N_W = (48, 96)
+VERIFY_N_X = 192
+#: target eigenvalues reported
+COUNT = 3
+#: those with |t_k| <= COMPARE_SPAN |t_1| are compared (the check's own grid error grows with
+#: |t_k|: example 1's third, -18.04, moves by 1 % between n_x = 96 and 768)
+COMPARE_SPAN = 2.5
+
+Pencil = tuple[sp.csr_matrix, sp.csr_matrix]
+
+
+@dataclass(frozen=True)
+class SpectrumVerification:
+    """The outcome of a design's spectrum check.
+
+    ``rightmost``: the ``COUNT`` rightmost discrete eigenvalues found (extrapolated in n_w);
+    ``target``: the ``COUNT`` rightmost target eigenvalues; ``errors[k]``: the relative distance of
+    target k to the nearest discrete eigenvalue; ``right_excess``: how far (relative to |t_1|) the
+    rightmost discrete eigenvalue lies to the right of t_1 (0 where it does not);
+    ``relative_error`` = max(errors, right_excess); ``passed`` = relative_error <= tolerance.
+    """
+
+    loop: str  # "controller" or "observer"
+    rightmost: np.ndarray
+    target: np.ndarray
+    errors: np.ndarray
+    right_excess: float
+    relative_error: float
+    tolerance: float
+    passed: bool
+    compared: int
+    n_w: tuple[int, int]
+    n_x: int
+    seconds: float
+    eigenvalues: np.ndarray = field(repr=False)
+
+    def as_json(self) -> dict[str, Any]:
+        """The ``verification`` entry of ``design --json`` (``docs/verification.md``)."""
+        return {
+            "rightmost": [[float(e.real), float(e.imag)] for e in self.rightmost],
+            "target": [float(t) for t in self.target],
+            "errors": [float(e) for e in self.errors],
+            "compared": int(self.compared),
+            "relative_error": float(self.relative_error),
+            "tolerance": float(self.tolerance),
+            "passed": bool(self.passed),
+        }
+
+    def summary(self) -> str:
+        """One line for the text output."""
+        what = {"controller": "closed loop", "observer": "observer error system"}[self.loop]
+        lead = self.rightmost[0]
+        verdict = "passed" if self.passed else "FAILED"
+        lead_s = f"{lead.real:.4f}" + (f"{lead.imag:+.3f}j" if abs(lead.imag) > 1e-9 else "")
+        return (f"verification of the {what} {verdict}: rightmost eigenvalue {lead_s} vs target "
+                f"{self.target[0]:.4f}, relative error {self.relative_error:.1e} (tolerance {self.tolerance:.0e})")
+
+
+def pencil_eigenvalues_near(M: sp.spmatrix, A: sp.spmatrix, shifts: np.ndarray, *, k: int = 6) -> np.ndarray:
+    """Finite eigenvalues lambda of A v = lambda M v nearest to each shift (shift-invert Arnoldi).
+
+    For a shift sigma, the eigenvalues mu of (A - sigma M)^{-1} M of largest modulus give
+    lambda = sigma + 1/mu (the infinite eigenvalues of a singular M map to mu = 0).  Returns the
+    union over the shifts (duplicates within 1e-7 relative removed; conjugates added for real
+    pencils), sorted by decreasing real part."""
+    out: list[np.ndarray] = []
+    Mc = sp.csc_matrix(M)
+    for s in np.atleast_1d(shifts):
+        sigma: complex | float = complex(s) if complex(s).imag != 0.0 else float(complex(s).real)
+        dtype = complex if isinstance(sigma, complex) else float
+        lu = spla.splu(sp.csc_matrix(A - sigma * Mc, dtype=dtype))
+        op = spla.LinearOperator(A.shape, matvec=lambda v, lu=lu: lu.solve(Mc @ v), dtype=dtype)  # type: ignore[misc]
+        kk = min(k, A.shape[0] - 2)
+        mu = spla.eigs(op, k=kk, which="LM", return_eigenvectors=False, tol=1e-12,
+                       ncv=min(A.shape[0] - 1, max(2 * kk + 1, 20)))
+        mu = mu[np.abs(mu) > 1e-12]
+        out.append(sigma + 1.0 / mu)
+    ev = np.concatenate(out) if out else np.zeros(0, complex)
+    ev = np.where(np.abs(ev.imag) <= 1e-8 * np.maximum(np.abs(ev), 1.0), ev.real + 0j, ev)  # ARPACK's rounding
+    ev = np.concatenate([ev, np.conj(ev)])
+    ev = ev[np.argsort(-ev.real, kind="stable")]
+    keep: list[complex] = []
+    for e in ev:
+        if all(abs(e - q) > 1e-7 * max(1.0, abs(e)) for q in keep):
+            keep.append(complex(e))
+    return np.array(keep, dtype=complex)
+
+
+def _shifts(target: np.ndarray) -> np.ndarray:
+    """Right of t_1 (by half its modulus: anything that would make the loop slower than alpha_c
+    is nearer to it than the targets are) and a little to the right of each further target."""
+    scale = max(abs(float(target[0])), 1.0)
+    return np.array([target[0] + 0.5 * scale] + [t + 0.05 * max(abs(t), 1.0) for t in target[1:]])
+
+
+def _richardson(coarse: np.ndarray, fine: np.ndarray, ratio: float) -> np.ndarray:
+    """(r^2 fine - coarse) / (r^2 - 1), pairing each fine eigenvalue with its nearest coarse one
+    (left as it is where no coarse eigenvalue is within 10 % of it: not a converging mode)."""
+    r2 = ratio**2
+    out = fine.copy()
+    for i, e in enumerate(fine):
+        if coarse.size == 0:
+            break
+        j = int(np.argmin(np.abs(coarse - e)))
+        if abs(coarse[j] - e) <= 0.1 * max(abs(e), 1.0):
+            out[i] = (r2 * e - coarse[j]) / (r2 - 1.0)
+    return out
+
+
+def verify_spectrum(
+    *, loop: str, pencil: Callable[[int, int], Pencil], target: np.ndarray,
+    tolerance: float = VERIFY_TOLERANCE, n_w: tuple[int, int] = VERIFY_N_W, n_x: int = VERIFY_N_X,
+) -> SpectrumVerification:
+    """Compare the rightmost eigenvalues of ``pencil(n_w, n_x)`` (extrapolated over the pair
+    ``n_w``) with ``target`` (the pass criterion of the module docstring)."""
+    started = time.perf_counter()
+    target = np.asarray(target, dtype=float)
+    compared = target[np.abs(target) <= COMPARE_SPAN * abs(target[0])]
+    shifts = _shifts(compared)
+    found = [pencil_eigenvalues_near(*pencil(nw, n_x), shifts, k=8) for nw in n_w]
+    ev = _richardson(found[0], found[1], n_w[1] / n_w[0])
+    ev = ev[np.argsort(-ev.real, kind="stable")]
+    scale = np.maximum(np.abs(target), 1e-12)
+    errors = np.array([np.min(np.abs(ev - t)) / s if ev.size else np.inf for t, s in zip(target, scale, strict=True)])
+    excess = max(0.0, float((ev[0].real - target[0]) / scale[0])) if ev.size else np.inf
+    rel = float(max(np.max(errors[: compared.size]), excess))
+    rightmost = ev[:COUNT]
+    return SpectrumVerification(
+        loop=loop, rightmost=rightmost, target=target, errors=errors, right_excess=excess,
+        relative_error=rel, tolerance=float(tolerance), passed=bool(rel <= tolerance), compared=int(compared.size),
+        n_w=tuple(n_w), n_x=int(n_x), seconds=time.perf_counter() - started, eigenvalues=ev,
+    )
+
+
+def verify_state_feedback(plant: Plant, *, mu_c: float, k_w: Any, k_x: Any,
+                          tolerance: float = VERIFY_TOLERANCE) -> SpectrumVerification:
+    """The closed loop (plant) + (sff1), (sfb2) against target_eigenvalues - mu_c (Theorem 1)."""
+    from ..simulate.feedback import close_loop, feedback_matrix
+    from ..simulate.system import discretise
+
+    def pencil(nw: int, nx: int) -> Pencil:
+        disc = discretise(plant, n_w=nw, n_x=nx)
+        return close_loop(disc, feedback_matrix(disc, k_w=k_w, k_x=k_x))
+
+    target = target_eigenvalues(plant, count=COUNT) - mu_c
+    return verify_spectrum(loop="controller", pencil=pencil, target=target, tolerance=tolerance)
+
+
+def verify_observer(plant: Plant, *, mu_o: float, gains: Any,
+                    tolerance: float = VERIFY_TOLERANCE) -> SpectrumVerification:
+    """The observer error system (obse) against target_eigenvalues - mu_o (Theorem 2)."""
+    from ..simulate.observer import observer_error_system
+    from ..simulate.system import discretise
+
+    def pencil(nw: int, nx: int) -> Pencil:
+        return observer_error_system(discretise(plant, n_w=nw, n_x=nx), gains)
+
+    target = target_eigenvalues(plant, count=COUNT) - mu_o
+    return verify_spectrum(loop="observer", pencil=pencil, target=target, tolerance=tolerance)
