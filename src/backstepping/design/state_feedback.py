@@ -343,6 +343,11 @@ def _positional(fs):  # type: ignore[no-untyped-def]
     return [lambda s, f=f: f(z=np.asarray(s, dtype=float)) for f in fs]
 
 
+def _merge_close(b: np.ndarray, tol: float) -> np.ndarray:
+    """Sorted points with each cluster closer than ``tol`` replaced by its last point."""
+    return b[np.append(np.diff(b) > tol, True)] if b.size else b
+
+
 def _rule_to_one(a: float, breaks: np.ndarray, *, panels: int) -> tuple[np.ndarray, np.ndarray]:
     """Nodes and weights for int_a^1 g(s) ds where g may jump at ``breaks`` and, as s -> b- at a
     break b or at b = 1, behave like c (b - s)^{-1/2} or c0 + c1 sqrt(b - s) (Q(1, .): its end
@@ -352,13 +357,18 @@ def _rule_to_one(a: float, breaks: np.ndarray, *, panels: int) -> tuple[np.ndarr
     [a, 1] is cut at the breaks; each piece [lo, hi] is mapped by s = hi - (hi - lo) v^2
     (ds = 2 (hi - lo) v dv: those behaviours become smooth in v) and split into panels uniform in
     v, about ``panels`` in all in proportion to the lengths (at least 2 per piece), 8-point Gauss
-    on each.  Breaks within 1e-12 (relative) of a or 1 are ignored (empty pieces).
+    on each.  Breaks within 1e-12 (relative) of a or 1 are ignored (empty pieces), and so are all
+    but the last of breaks closer than that to each other.
     """
     L = 1.0 - a
     if L <= 0:
         return np.zeros(0), np.zeros(0)
     b = np.unique(np.asarray(breaks, dtype=float))
     b = b[(b > a + 1e-12 * L) & (b < 1.0 - 1e-12 * L)]
+    # one point met twice a rounding error apart (a jump level of ^-K at a break of Q(1, .)) is one
+    # break, the last of the cluster: a piece of length ~1e-16 maps every node onto its end, where
+    # Q(1, .) may be singular (NaN in the gain, "Factor is exactly singular" in the closed loop)
+    b = _merge_close(b, 1e-12 * L)
     e = np.concatenate([[a], b, [1.0]])
     s_parts, w_parts = [], []
     for lo, hi in zip(e[:-1], e[1:], strict=True):
@@ -658,6 +668,12 @@ def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64):  # ty
                 cc = np.zeros((m, n))
                 cc[i, j] = c
                 singular_points.append((float(bt.zeta_star[i, j]), cc))
+    for name, values in (("k_w", kw), ("k_x", kx)):
+        if not np.all(np.isfinite(values)):  # never hand out a NaN gain
+            bad = np.argwhere(~np.isfinite(values))[0]
+            where = (z if name == "k_w" else zeta)[bad[0]]
+            raise FloatingPointError(f"the gain {name} is not finite at zeta = {where:.12g} (entry {bad[1] + 1}, "
+                                     f"{bad[2] + 1}): an internal quadrature error, please report the plant")
     k_w = GainFunction(z, kw)
     k_x = GainFunction(zeta, kx, singular=sing1, singular_points=tuple(singular_points))
     return k_w, k_x
@@ -683,7 +699,7 @@ def _moments(Q1, a: np.ndarray, b: np.ndarray, breaks: np.ndarray, singular: np.
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     lo_all, hi_all, owner = [], [], []
     for i, (ai, bi) in enumerate(zip(a, b, strict=True)):
-        inner = breaks[(breaks > ai + 1e-14) & (breaks < bi - 1e-14)]
+        inner = _merge_close(np.sort(breaks[(breaks > ai + 1e-14) & (breaks < bi - 1e-14)]), 1e-13)
         e = np.concatenate([[ai], inner, [bi]])
         lo_all.append(e[:-1])
         hi_all.append(e[1:])
