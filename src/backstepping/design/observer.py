@@ -462,6 +462,7 @@ class ObserverDesign:
     gamma_sing: np.ndarray
     gains: object  # ObserverGains
     L_tilde_w: np.ndarray = field(repr=False)  # (N+1, m, m) on the grid
+    verification: object = None  # SpectrumVerification of the error system (None: not verified)
 
     @property
     def plant(self) -> Plant:
@@ -494,8 +495,12 @@ def _lam_minus(plant: Plant, s: np.ndarray) -> np.ndarray:
 _GRADE = 12
 
 
-def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesign:
-    """The whole observer of Section IV: (app:k1o), (Ke:fso), (app:k2o), then (obsgain2), (obsgain1)."""
+def design_observer(plant: Plant, *, mu_o: float, n: int = 200, verify: bool = True) -> ObserverDesign:
+    """The whole observer of Section IV: (app:k1o), (Ke:fso), (app:k2o), then (obsgain2), (obsgain1).
+
+    With ``verify`` the design checks itself: the rightmost eigenvalues of the error system (obse)
+    with these gains, on the simulator's discretisation, against the target spectrum of Theorem 2
+    (:func:`~backstepping.design.verification.verify_observer`; ``design.verification``)."""
     from ..kernels.cascade import solve_observer_cascade_kernel
     from ..simulate.feedback import GainFunction
     from ..simulate.observer import ObserverGains
@@ -663,5 +668,8 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200) -> ObserverDesig
         L_singular=L_sing if np.any(L_sing) else None,
         L_singular_points=tuple(L_points),
     )
+    from .verification import verify_observer
+
+    verification = verify_observer(plant, mu_o=mu_o, gains=gains) if verify else None
     return ObserverDesign(kernels=kernels, couplings=couplings, N_tilde=Nt, Q=Q, gamma_sing=gamma_sing,
-                          gains=gains, L_tilde_w=Ltw)
+                          gains=gains, L_tilde_w=Ltw, verification=verification)
