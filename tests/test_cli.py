@@ -726,6 +726,60 @@ def both_designs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[s
     return path, json.loads(buffer.getvalue())
 
 
+def test_design_json_carries_the_verification(both_designs: tuple[Path, dict[str, object]]) -> None:
+    """``design --json`` key ``verification``: for controller and observer each the three rightmost
+    eigenvalues [re, im], the three target eigenvalues, the relative error and ``passed``
+    (``design/verification.py``); example 2 at N = 40 passes both (measured 2.4e-4 and 1.3e-3)."""
+    _, facts = both_designs
+    ver = facts["verification"]
+    assert set(ver) == {"controller", "observer"}
+    for key, alpha in (("controller", ALPHA_C), ("observer", ALPHA_O)):
+        v = ver[key]
+        assert {"rightmost", "target", "relative_error", "passed"} <= set(v)
+        assert len(v["rightmost"]) == 3 and all(len(e) == 2 for e in v["rightmost"])
+        assert len(v["target"]) == 3 and v["target"][0] == pytest.approx(alpha, abs=1e-6)
+        assert v["passed"] is True and v["relative_error"] <= v["tolerance"]
+        assert v["rightmost"][0][0] == pytest.approx(alpha, rel=v["tolerance"])
+
+
+def test_design_text_says_the_verification_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = run(["design", EX1, "--mu-c", "3", "--n", "40", "--out", tmp_path / "d.nc"], capsys)
+    assert code == 0, err
+    lines = [ln for ln in out.splitlines() if ln.startswith("verification")]
+    assert len(lines) == 1 and "closed loop passed" in lines[0] and "-5.3193" in lines[0]
+
+
+def test_a_perturbed_gain_fails_the_verification_with_exit_3(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """k_w scaled by 1.1 (a wrong gain that looks like a right one): the design is written, the
+    command names the failed check and exits with status 3 (measured: lambda_1 -5.69 against
+    alpha_c = -5.3193, relative error 7e-2)."""
+    from backstepping.design import state_feedback as sf
+    from backstepping.simulate.feedback import GainFunction
+
+    original = sf.feedback_gains
+
+    def perturbed(*a, **k):  # type: ignore[no-untyped-def]
+        k_w, k_x = original(*a, **k)
+        return GainFunction(k_w.zeta, 1.1 * k_w.values, k_w.singular, k_w.singular_points), k_x
+
+    monkeypatch.setattr(sf, "feedback_gains", perturbed)
+    target = tmp_path / "d.nc"
+    code, out, err = run(["design", EX1, "--mu-c", "3", "--n", "40", "--out", target, "--json"], capsys)
+    assert code == 3, err
+    assert target.exists()  # written, to be inspected
+    facts = json.loads(out)
+    v = facts["verification"]["controller"]
+    assert v["passed"] is False and v["relative_error"] > 0.05 and facts["verification"]["observer"] is None
+    assert "state feedback failed its verification" in err and "Traceback" not in err
+    # simulate --mu-c designs in memory: the run is written too, and the status is 3
+    run_file = tmp_path / "run.nc"
+    code, out, err = run(["simulate", EX1, "--mode", "state-feedback", "--mu-c", "3", "--n", "40", "--t-end", "0.2",
+                          "--out", run_file, *FAST], capsys)
+    assert code == 3 and run_file.exists() and "failed its verification" in err
+
+
 def test_design_both_json_and_file(both_designs: tuple[Path, dict[str, object]]) -> None:
     path, facts = both_designs
     assert CONTRACT_KEYS | {"alpha_c", "alpha_o", "mu_c", "mu_o"} <= set(facts)

@@ -12,7 +12,8 @@ Commands::
 MODE is ``open-loop``, ``state-feedback`` (sff1), (sfb2), ``observer`` (obs) or ``compensator``
 (Section V).
 
-Exit status: 0 done, 2 bad input (the message on stderr says what and where), 1 anything else.
+Exit status: 0 done, 2 bad input (the message on stderr says what and where), 3 a design that
+fails its own verification (written all the same, to be inspected), 1 anything else.
 Nothing is written where a command fails: every output file appears whole or not at all.
 """
 
@@ -25,7 +26,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import Any, TextIO
@@ -52,7 +53,7 @@ _MODE_NEEDS: dict[str, tuple[bool, bool]] = {
 }
 
 #: Exit statuses of the contract.
-EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_VERIFICATION = 0, 1, 2, 3
 
 PROG = "backstepping"
 
@@ -379,6 +380,7 @@ class _Gains:
     k_x: Any = None
     observer: Any = None  # ObserverGains
     attrs: dict[str, float | None] | None = None
+    verifications: list[Any] = field(default_factory=list)  # of designs made here (not of a design file)
 
 
 def _attr(attrs: Any, key: str) -> float | None:
@@ -465,6 +467,7 @@ def _mode_gains(args: argparse.Namespace, plant: Plant, progress: _Progress) -> 
         design = design_state_feedback(plant, mu_c=args.mu_c, n=args.n)
         g.k_w, g.k_x = design.k_w, design.k_x
         g.attrs.update(mu_c=float(args.mu_c), alpha_c=float(design.alpha_c))
+        g.verifications.append(design.verification)
     if observer:
         from .design.observer import design_observer
 
@@ -472,6 +475,7 @@ def _mode_gains(args: argparse.Namespace, plant: Plant, progress: _Progress) -> 
         obs = design_observer(plant, mu_o=args.mu_o, n=args.n)
         g.observer = obs.gains
         g.attrs.update(mu_o=float(obs.mu_o), alpha_o=float(obs.alpha_o))
+        g.verifications.append(obs.verification)
     progress.stage("simulating")
     return g
 
@@ -558,7 +562,22 @@ def _simulate(args: argparse.Namespace, out: TextIO) -> int:
         f"simulated {args.mode} to t = {args.t_end:g} ({len(result.t)} time points, {elapsed:.1f} s): "
         f"norm {norm[0]:.4g} -> {norm[-1]:.4g}{error}{rates}; wrote {written}\n"
     )
-    return EXIT_OK
+    for v in g.verifications:
+        out.write(v.summary() + "\n")
+    return _verification_status(g.verifications, written=written)
+
+
+def _verification_status(verifications: Sequence[Any], *, written: str) -> int:
+    """EXIT_VERIFICATION (with the failure named on stderr) where a design failed its spectrum
+    check (``design/verification.py``); the output was written all the same, to be inspected."""
+    failed = [v for v in verifications if v is not None and not v.passed]
+    for v in failed:
+        what = {"controller": "the state feedback", "observer": "the observer"}[v.loop]
+        lead = v.rightmost[0]
+        _error(f"{what} failed its verification: rightmost eigenvalue {lead.real:.6g}{lead.imag:+.3g}j against the "
+               f"target {v.target[0]:.6g} (relative error {v.relative_error:.2e} > tolerance {v.tolerance:.0e}); "
+               f"{written} was written for inspection", sys.stderr)
+    return EXIT_VERIFICATION if failed else EXIT_OK
 
 
 # --------------------------------------------------------------------------------- design
@@ -592,6 +611,7 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
     grid: np.ndarray | None = None
     facts_design: dict[str, Any] = {"mu_c": None, "alpha_c": None, "mu_o": None, "alpha_o": None}
     summary: list[str] = []
+    verifications: dict[str, Any] = {"controller": None, "observer": None}
     with _Progress("design", fractions=False) as progress:
         if args.mu_c is not None:
             from .design.export import state_feedback_variables
@@ -603,6 +623,7 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
             variables.update(state_feedback_variables(design))
             grid = kernels.grid
             facts_design.update(mu_c=float(kernels.mu_c), alpha_c=float(kernels.alpha_c))
+            verifications["controller"] = design.verification
             summary.append(
                 f"mu_c = {kernels.mu_c:g}, predicted decay rate alpha_c = {kernels.alpha_c:.4f} "
                 f"(mu_max = {kernels.mu_max:.4f})"
@@ -619,6 +640,7 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
                 raise RuntimeError("the state feedback and the observer were designed on different grids")
             grid = z
             facts_design.update(mu_o=float(obs.mu_o), alpha_o=float(obs.alpha_o))
+            verifications["observer"] = obs.verification
             summary.append(
                 f"mu_o = {obs.mu_o:g}, predicted decay rate alpha_o = {obs.alpha_o:.4f} "
                 f"(mu_max = {obs.kernels.mu_max:.4f})"
@@ -631,11 +653,15 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
         assert grid is not None
         write_design(target, z=grid, variables=variables, attrs=attrs)
     facts.update(facts_design)
+    facts["verification"] = {k: (v.as_json() if v is not None else None) for k, v in verifications.items()}
     if args.json:
         out.write(json.dumps(facts, allow_nan=False) + "\n")
     else:
         out.write(f"designed {args.plant}: " + "; ".join(summary) + f"; wrote {args.out}\n")
-    return EXIT_OK
+        for v in verifications.values():
+            if v is not None:
+                out.write(v.summary() + "\n")
+    return _verification_status(list(verifications.values()), written=str(args.out))
 
 
 # ---------------------------------------------------------------------------------- paper
@@ -647,7 +673,7 @@ def _paper(args: argparse.Namespace, out: TextIO) -> int:
         res = run_paper(Path(args.out), progress=progress.stage)
     out.write("\n".join(res.lines) + "\n")
     out.write(f"wrote {args.out}/ in {time.perf_counter() - started:.1f} s\n")
-    return EXIT_OK
+    return _verification_status(list(res.verifications.values()), written=f"{args.out}/")
 
 
 # --------------------------------------------------------------------------------- parser
@@ -655,7 +681,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _ArgumentParser(
         prog=PROG,
         description="Backstepping control of coupled hyperbolic-parabolic PDE-PDE systems.",
-        epilog="Exit status: 0 done, 2 bad input, 1 anything else.",
+        epilog="Exit status: 0 done, 2 bad input, 3 a design that fails its own verification (written), 1 anything else.",
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_ArgumentParser)

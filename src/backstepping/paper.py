@@ -47,6 +47,12 @@ class PaperResults:
     out: Path
     numbers: dict[str, float] = field(default_factory=dict)
     lines: list[str] = field(default_factory=list)
+    verifications: dict[str, object] = field(default_factory=dict)  # SpectrumVerification per design
+
+    @property
+    def verified(self) -> bool:
+        """Every design passed its spectrum check (``design/verification.py``)."""
+        return all(v.passed for v in self.verifications.values())  # type: ignore[attr-defined]
 
 
 def closed_loop_norm(plant: Plant, result: object) -> tuple[np.ndarray, np.ndarray]:
@@ -78,6 +84,7 @@ def _example_1(res: PaperResults, *, say: Callable[[str], None], n: int, n_w: in
     t0 = time.perf_counter()
     design = design_state_feedback(plant, mu_c=3.0, n=n)
     t_design = time.perf_counter() - t0
+    res.verifications["example 1, state feedback"] = design.verification
     say("example 1: closed-loop simulation")
     t0 = time.perf_counter()
     sim = simulate_state_feedback(
@@ -100,6 +107,7 @@ def _example_1(res: PaperResults, *, say: Callable[[str], None], n: int, n_w: in
         f"- simulation: n_w = {n_w}, n_x = {n_x}, t in [0, {t_end:g}] ({t_sim:.2f} s)",
         f"- closed-loop norm: {sim.norm[0]:.4f} at t = 0, {sim.norm[-1]:.3e} at t = {t_end:g}",
         f"- fitted decay rate of the norm on t in [1, {t_end:g}]: {fitted:.4f} (predicted {alpha_c:.4f})",
+        f"- {design.verification.summary()}",
         "- figures: `fig4-states.png` (w_1, w_2, x_1..x_4 over (z, t)), `fig4-norm.png` (norm against the predicted rate)",
         "",
     ]
@@ -124,6 +132,8 @@ def _example_2(res: PaperResults, *, say: Callable[[str], None], n: int, n_w: in
     t0 = time.perf_counter()
     ob = design_observer(plant, mu_o=6.0, n=n)
     t_design_o = time.perf_counter() - t0
+    res.verifications["example 2, state feedback"] = sf.verification
+    res.verifications["example 2, observer"] = ob.verification
     say("example 2: compensator simulation")
     t0 = time.perf_counter()
     sim = simulate_compensator(
@@ -178,6 +188,8 @@ def _example_2(res: PaperResults, *, say: Callable[[str], None], n: int, n_w: in
         f"- observer design: mu_o = 6, predicted decay rate alpha_o = {alpha_o:.6f} "
         f"(Theorem 2; kernel grid N = {n}; {t_design_o:.2f} s); the gain L has the z^(-1/2) part "
         f"diag(L_singular) = {sing} at z = 0",
+        f"- state feedback: {sf.verification.summary()}",
+        f"- observer: {ob.verification.summary()}",
         f"- compensator simulation (Section V): the plant from example 1's initial state, the observer from zero; "
         f"n_w = {n_w}, n_x = {n_x}, t in [0, {t_end:g}] ({t_sim:.2f} s); transport time D = {D:.4f}",
         f"- observer error (left panel): {error[0]:.4f} at t = 0, {error[-1]:.3e} at t = {t_end:g}; "
