@@ -58,9 +58,11 @@ VERIFY_N_W = (48, 96)
 VERIFY_N_X = 192
 #: target eigenvalues reported
 COUNT = 3
-#: those with |t_k| <= COMPARE_SPAN |t_1| are compared (the check's own grid error grows with
-#: |t_k|: example 1's third, -18.04, moves by 1 % between n_x = 96 and 768)
-COMPARE_SPAN = 2.5
+#: those with |t_k| <= COMPARE_SPAN |t_1| are compared: the check's own grid error grows with
+#: |t_k| (example 1's third, -18.04 = 3.4 t_1, moves by 1 % between n_x = 96 and 768; a 3x1
+#: plant with interior singular gains, random seed 1012: its third, 1.95 t_1, is 1.3e-2 off on the
+#: check's grids where grids 4 times finer give 4.4e-3, while its first two agree to 2e-4)
+COMPARE_SPAN = 1.5
 
 Pencil = tuple[sp.csr_matrix, sp.csr_matrix]
 
