@@ -43,7 +43,9 @@ from hypothesis import strategies as st
 from backstepping.analysis import fit_rate
 from backstepping.design.state_feedback import design_state_feedback
 from backstepping.design.target import mu_max, target_eigenvalues
+from backstepping.design.verification import verify_spectrum
 from backstepping.plantfile import loads_plant
+from backstepping.random_plants import random_plant
 from backstepping.simulate import SimulationOptions, simulate_state_feedback
 from backstepping.simulate.feedback import close_loop, feedback_matrix
 from backstepping.simulate.system import discretise
@@ -414,3 +416,91 @@ def test_random_plants_rightmost_eigenvalue_is_alpha_c(example) -> None:  # type
 @given(random_plants(st.just(0)))
 def test_random_plants_without_x_plus_rightmost_eigenvalue_is_alpha_c(example) -> None:  # type: ignore[no-untyped-def]
     _check_random_plant(*example)
+
+
+# ------------------------------------------------- (4) the whole class: n_- up to 4, every block
+
+# issue 9's minimal case: n_- = 3, n_+ = 2, H_3^1 diagonal, the one coupling a constant G_1^3 entry
+# above the diagonal of its x_- block (w_3 into the x_{-,2} equation).  Before the fix of the jump
+# part J of G~_1^4 at the origin (docs/methods-decoupling.md, "The origin of the moving line") its
+# closed loop had lambda_1 = -2.0323 / -2.0337 at N = 100 / 200 against alpha_c = -2 (1.7 %, not
+# falling) and lambda_2 -3.1715 against -3.1746; the entry below the diagonal (row 3, column 2)
+# had lambda_2 = -3.2824 / -3.2871 (3.5 % off) with a right lambda_1.
+PLANT_3X2_G13 = """
+name = "n_- = 3, n_+ = 2, one G_1^3 entry"
+[parabolic]
+theta = ["2.2*(1 + 0.1*sin(2*z))", "1.2*(1 - 0.1*sin(3*z+1))", "0.6*(1+0.05*cos(z))"]
+F = [["1 + 0.3*cos(pi*z)", "0.2", "-0.3"], ["0.1", "0.5", "0.2*z"], ["-0.2", "0.3", "1.0"]]
+Q0 = [0.3, -0.2, 0.5]
+[hyperbolic]
+lambda = ["5*(1+0.1*cos(z))", "3*(1-0.1*cos(2*z))", "1.7*(1+0.05*cos(z))", "-2*(1+0.1*z)", "-3.5*(1-0.1*z)"]
+A = [["0","0.3","-0.2","0.4","0.1*z"],["0.2","0","0.3","-0.3","0.2"],["-0.4","0.1","0","0.2","0.3"],["0.3","-0.2","0.1","0","0.4"],["0.2","0.3","-0.3","0.1","0"]]
+Qplus = [[0.5, -0.3, 0.2], [0.1, 0.4, -0.6]]
+Qminus = [[0.3, -0.2], [0.5, 0.1], [-0.4, 0.6]]
+[coupling]
+H3_1 = [[1.2, 0, 0], [0, -0.8, 0], [0, 0, 1.5]]
+G1_3 = [["0", "0", "0"], ["0", "0", "G"], ["0", "0", "0"], ["0", "0", "0"], ["0", "0", "0"]]
+"""
+
+
+def _fine_check(plant, mu_c: float, design):  # type: ignore[no-untyped-def]
+    """The design's spectrum check on grids twice as fine as its own (n_w = 96/192, n_x = 384)."""
+    def pencil(n_w: int, n_x: int):  # type: ignore[no-untyped-def]
+        disc = discretise(plant, n_w=n_w, n_x=n_x)
+        return close_loop(disc, feedback_matrix(disc, k_w=design.k_w, k_x=design.k_x))
+
+    return verify_spectrum(loop="controller", pencil=pencil, target=target_eigenvalues(plant, count=3) - mu_c,
+                           n_w=(96, 192), n_x=384)
+
+
+@pytest.mark.parametrize("entry", [(1, 2), (2, 1)], ids=["above-diagonal", "below-diagonal"])
+def test_issue9_minimal_case_converges_to_the_target(entry: tuple[int, int]) -> None:
+    """lambda_1 within 1e-3 of alpha_c at N = 200, and the largest relative error of the compared
+    eigenvalues (lambda_1, lambda_2; the check on grids twice as fine as the design's own) falls
+    over N = 25, 50, 100, 200.  Measured: above the diagonal 7.8e-4, 2.1e-4, 5.2e-5, 1.3e-5 (lambda_2;
+    order 1.97; lambda_1 4.7e-5 ... 4.2e-6, the check's floor), below 2.5e-4, 7.7e-5, 2.6e-5, 7.2e-6
+    (lambda_1; order 1.70)."""
+    rows = [["0"] * 3 for _ in range(5)]
+    rows[entry[0]][entry[1]] = "0.5"
+    text = PLANT_3X2_G13.replace(PLANT_3X2_G13.strip().splitlines()[-1],
+                                 "G1_3 = " + _matrix([[_q(e) for e in r] for r in rows]))
+    plant = loads_plant(text, path="<3x2 G1_3>")
+    mu_c = mu_max(plant) + 2.0
+    errors = {}
+    for n in (25, 50, 100, 200):
+        d = design_state_feedback(plant, mu_c=mu_c, n=n, verify=False)
+        v = _fine_check(plant, mu_c, d)
+        errors[n] = v.errors[:2]
+        print(f"G1_3{entry} N = {n}: relative errors {v.errors}, eigenvalues {v.eigenvalues[:3]}")
+    assert abs(v.rightmost[0].real - v.target[0]) <= 1e-3 and abs(v.rightmost[0].imag) < 1e-9
+    ns = (25, 50, 100, 200)
+    worst = [float(np.max(errors[n])) for n in ns]
+    assert all(a > b for a, b in zip(worst[:-1], worst[1:])), worst
+    order = float(-np.polyfit(np.log(ns), np.log(worst), 1)[0])
+    assert order >= 1.6, (order, worst)
+
+
+#: a derandomised sample of the whole class (``backstepping.random_plants``): (n_-, n_+, seed),
+#: every admissible block present with probability 1/2, full H_3^1 of any sign pattern.  Measured
+#: at N = 80 (relative error of the compared eigenvalues, ``design.verification``) in the comments
+WHOLE_CLASS = [
+    (4, 1, 9001),  # G1_3 G1_5 G2_2 G2_3 G3_1: 2.5e-3 (N = 40, 80, 160: 1.0e-2, 2.5e-3, 5.9e-4, order 2.1)
+    (3, 2, 5008),  # G1_3 G2_1 G2_2 G2_3 G3_1 G3_2 G3_3: 4.3e-5
+    (2, 3, 5012),  # G1_3 G1_4 G1_5 G2_1 G2_3 G3_1 G3_3: 8.7e-5
+    (1, 2, 5011),  # G1_2 G1_4 G2_2 G3_3: 3.0e-6
+]
+WHOLE_CLASS_N = 80
+
+
+@pytest.mark.parametrize("m, p, seed", WHOLE_CLASS, ids=[f"{m}x{p}-{s}" for m, p, s in WHOLE_CLASS])
+def test_whole_class_designs_verify_themselves(m: int, p: int, seed: int) -> None:
+    """The state feedback of random plants of the whole class: finite gains, and the design's own
+    spectrum check passes (the rightmost closed-loop eigenvalues are the target's within the check's
+    tolerance); ``benchmarks/random_plants.py`` runs 100 such plants."""
+    rp = random_plant(seed, form="feedback", n_minus=m, n_plus=p)
+    assert (rp.plant.n_minus, rp.plant.n_plus) == (m, p) and rp.plant.strict_feedback().holds
+    d = design_state_feedback(rp.plant, mu_c=rp.mu, n=WHOLE_CLASS_N)
+    assert np.all(np.isfinite(d.k_w.values)) and np.all(np.isfinite(d.k_x.values))
+    v = d.verification
+    print(rp.label, v.summary(), v.errors)
+    assert v.passed, (rp.label, v.summary(), rp.text)
