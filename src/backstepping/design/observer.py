@@ -122,6 +122,12 @@ class ObserverKernels:
         return out
 
     @cached_property
+    def jumps(self) -> tuple[_KbarJump, ...]:
+        """The jump lines of K-bar_- with their steps (:class:`_KbarJump`)."""
+        m = self.plant.n_minus
+        return tuple(_KbarJump.build(self.K, jl, self.n) for jl in self.K.jump_lines if jl.row < m and jl.col < m)
+
+    @cached_property
     def column_rules(self) -> _ColumnRules:
         """The jump-aware rules of int_zeta^1 f(s) K-bar_-(s, zeta) ds at the grid columns (built once)."""
         return _ColumnRules.build(self)
@@ -190,6 +196,103 @@ class ObserverCouplings:
     F: np.ndarray
     H2: np.ndarray
     H3: np.ndarray
+    #: the jump part J(z, zeta) of V (a callable, or None): V - J is continuous across the jump
+    #: lines of K-bar; see :func:`_coupling_jump`
+    V_jump: Callable[..., np.ndarray] | None = field(default=None, repr=False, compare=False)
+
+
+def _coupling_jump(kernels: ObserverKernels) -> Callable[..., np.ndarray] | None:
+    """The jump part J(z, zeta) of V (obset2), (..., n_-, n_-), or None.
+
+    V contains -H_1^3(z) K-bar_-(z, zeta); across a jump line zeta = zeta*(z) of K-bar_{r,c}
+    (:class:`_KbarJump`) it steps by -H_1^3(z)_{., r} [K](z) from the side of (1, 0) ("below",
+    zeta < zeta*(z)) to the diagonal's.  J = H_1^3(z)_{., r} [K](z) e_c^T on the side below the
+    line, 0 above it: V - J is continuous (kinked), J vanishes on the diagonal zeta = z, the moving
+    line of (Ke:fso) after Lemma 2's map, so the diagonal trace that the solver differentiates is
+    that of the continuous part, the corner (1, 1), where every line ends, included (there the
+    limit along the diagonal, the "above" value).  ``nodes=True`` gives the grid-sample convention
+    (a node on a line holds the value from below: K-bar_minus is sampled with side="below")."""
+    plant = kernels.plant
+    if not plant.has("H1_3") or not kernels.jumps:
+        return None
+    H13 = plant.block("H1_3")
+    m = plant.n_minus
+    tol = 1e-9 / kernels.n
+    jumps = kernels.jumps
+
+    def J(zz: np.ndarray, zeta: np.ndarray, *, nodes: bool = False) -> np.ndarray:
+        zz, zeta = np.broadcast_arrays(np.asarray(zz, dtype=float), np.asarray(zeta, dtype=float))
+        H = np.asarray(H13(np.clip(zz, 0.0, 1.0)), dtype=float)  # (..., m, n)
+        out = np.zeros(zz.shape + (m, m))
+        for jp in jumps:
+            star = jp.star(zz)
+            below = (zeta <= star + tol) if nodes else (zeta < star) & (zeta < zz)
+            out[..., :, jp.col] += np.where(below & (zz >= jp.z_at_0), jp.amp(np.clip(zz, jp.z_at_0, 1.0)), 0.0)[..., None] * H[..., :, jp.row]
+        return out
+
+    return J
+
+
+def _compose_jump_correction(kernels: ObserverKernels, A: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+    """What the trapezoid rule of :func:`_compose_lower` misses of int_zeta^z A(z, s) K-bar_-(s, zeta) ds
+    at the jumps of K-bar_-(., zeta): (N+1, N+1, r, n_-), to be added.
+
+    Along the column zeta_b, K-bar_{r,c}(s, zeta_b) steps by -[K](s*) at the jump level s* = s*(zeta_b)
+    (from the diagonal's side, s < s*, to the side of (1, 0)).  The step is the integral of
+    -A(z, s)_{., r} [K](s) e_c^T over s > s*, which the trapezoid rule on the samples takes as the
+    sum over the nodes s >= s*: O(h) off, with a sign depending on where s* falls in its cell (the
+    README's old limit: the Volterra composition of H_1^4 was O(h) across K-bar's jump lines).
+    Corrected in the cell of s* (:func:`_cell_jump_correction`) for the rows z_a >= z_{k+1}."""
+    n = kernels.n
+    z = kernels.grid
+    h = 1.0 / n
+    m = kernels.plant.n_minus
+    out = None
+    for jp in kernels.jumps:
+        s, k, d = _jump_cells(jp, n)
+        ok = k >= 0
+        nxt = z[np.clip(k + 1, 0, n)]
+        g_star = np.asarray(A(z[:, None], s[None, :]), dtype=float)[..., jp.row] * jp.amp(s)[None, :, None]  # (a, b, r)
+        g_next = np.asarray(A(z[:, None], nxt[None, :]), dtype=float)[..., jp.row] * jp.amp(nxt)[None, :, None]
+        corr = _cell_jump_correction(g_star, g_next, d[None, :], h)
+        rows = (z[:, None] >= nxt[None, :] - 1e-12) & ok[None, :]
+        if out is None:
+            out = np.zeros((n + 1, n + 1, corr.shape[-1], m))
+        out[..., jp.col] -= np.where(rows[..., None], corr, 0.0)
+    return np.zeros((n + 1, n + 1, 1, m)) if out is None else out
+
+
+def _T_w_jump_correction(kernels: ObserverKernels) -> np.ndarray | None:
+    """What the trapezoid rule misses of W(z_a, zeta_b) = int_{max(z_a, zeta_b)}^1 P-bar_I(z_a, s) V~(s, zeta_b) ds
+    at the jumps of the local term -H_1^3(s) K-bar_-(s, zeta_b) (:func:`_compose_jump_correction`
+    for the other integral): V~ steps by +H_1^3(s)_{., r} [K](s) e_c^T into s > s*(zeta_b).
+    P-bar_I(z_a, s*) by linear interpolation between the nodes of the cell (smooth in s).
+    (N+1, N+1, n_-, n_-), or None without H_1^3."""
+    plant = kernels.plant
+    if not plant.has("H1_3") or not kernels.jumps:
+        return None
+    n = kernels.n
+    z = kernels.grid
+    h = 1.0 / n
+    m = plant.n_minus
+    H13 = plant.block("H1_3")
+    PbI = kernels.P_bar_I_values  # [a, s]
+    out = np.zeros((n + 1, n + 1, m, m))
+    for jp in kernels.jumps:
+        s, k, d = _jump_cells(jp, n)
+        ok = k >= 0
+        kc = np.clip(k, 0, n - 1)
+        t = ((s - z[kc]) * n)[None, :, None, None]
+        P_star = (1 - t) * PbI[:, kc] + t * PbI[:, kc + 1]  # (a, b, m, m)
+        P_next = PbI[:, kc + 1]
+        hs = np.asarray(H13(s), dtype=float)[:, :, jp.row] * jp.amp(s)[:, None]  # (b, m)
+        hn = np.asarray(H13(z[kc + 1]), dtype=float)[:, :, jp.row] * jp.amp(z[kc + 1])[:, None]
+        g_star = np.einsum("abij,bj->abi", P_star, hs)
+        g_next = np.einsum("abij,bj->abi", P_next, hn)
+        corr = _cell_jump_correction(g_star, g_next, d[None, :], h)
+        rows = (z[:, None] <= z[kc][None, :] + 1e-12) & ok[None, :]
+        out[..., jp.col] += np.where(rows[..., None], corr, 0.0)
+    return out
 
 
 def _compose_lower(A: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -207,20 +310,74 @@ def _compose_lower(A: np.ndarray, K: np.ndarray) -> np.ndarray:
     return out
 
 
-def _jump_levels(K: ObserverHyperbolicKernel, zeta: float) -> np.ndarray:
-    """The z at which the jump lines of K-bar cross the column zeta (each line runs monotonically
-    from (z_at_0, 0) to (1, 1)): where K-bar(., zeta) jumps."""
-    out = []
-    zz = np.linspace(0.0, 1.0, 401)
-    for jl in K.jump_lines:
-        v = np.asarray(jl.zeta(zz), dtype=float)
-        ok = np.isfinite(v)
-        if not np.any(ok):
-            continue
-        zs, vs = zz[ok], v[ok]
-        if vs[0] <= zeta <= vs[-1] and np.all(np.diff(vs) >= 0):
-            out.append(float(np.interp(zeta, vs, zs)))
-    return np.array(out)
+@dataclass(frozen=True)
+class _KbarJump:
+    """One jump line of K-bar_- (entry (row, col) of the x_- block, row > col), as the couplings see it.
+
+    The line zeta = zeta*(z) runs from (z_at_0, 0) to the corner (1, 1); ``level(zeta)`` is its
+    inverse s*(zeta), the z at which it crosses the column zeta (s*(zeta) >= zeta).  ``amp(z)`` is
+    the step [K](z) = K-bar_{row,col}(z, zeta*+) - K-bar_{row,col}(z, zeta*-) ("above", the
+    diagonal's side, minus "below", the side of (1, 0)), transported smoothly along the line and
+    tabulated on N + 1 uniform levels of [z_at_0, 1] (piecewise cubic); at the corner it is the limit
+    along the line, the diagonal value minus 0-side value."""
+
+    row: int
+    col: int
+    z_at_0: float
+    zeta: Callable[[np.ndarray], np.ndarray]
+    amp: Callable[[np.ndarray], np.ndarray]
+
+    @staticmethod
+    def build(K: ObserverHyperbolicKernel, jl, n: int) -> _KbarJump:  # type: ignore[no-untyped-def]
+        z0 = float(jl.z_at_0)
+        t = np.linspace(0.0, 1.0, n + 1)
+        zt = z0 + (1.0 - z0) * t
+        st = np.clip(np.nan_to_num(np.asarray(jl.zeta(zt), dtype=float), nan=0.0), 0.0, zt)
+        st[-1] = 1.0
+        st[0] = 0.0
+        a = (K.K_bar(zt, st, side="above") - K.K_bar(zt, st, side="below"))[:, jl.row, jl.col]
+        tab = _interp_fn(t, np.nan_to_num(a)[:, None, None])
+
+        def amp(s: np.ndarray) -> np.ndarray:
+            s = np.asarray(s, dtype=float)
+            return tab((s - z0) / (1.0 - z0))[..., 0, 0]
+
+        return _KbarJump(row=jl.row, col=jl.col, z_at_0=z0, zeta=jl.zeta, amp=amp)
+
+    def star(self, z: np.ndarray) -> np.ndarray:
+        """zeta*(z) for z >= z_at_0, -1 below (no line at that level: the whole row is "above")."""
+        z = np.asarray(z, dtype=float)
+        v = np.asarray(self.zeta(np.clip(z, self.z_at_0, 1.0)), dtype=float)
+        return np.where(z >= self.z_at_0, np.nan_to_num(v, nan=-1.0), -1.0)
+
+    def level(self, zeta: np.ndarray) -> np.ndarray:
+        """s*(zeta): the z where the line crosses the column zeta (bisection on the monotone zeta*)."""
+        zeta = np.asarray(zeta, dtype=float)
+        lo = np.full(zeta.shape, self.z_at_0)
+        hi = np.ones(zeta.shape)
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            below = self.star(mid) < zeta
+            lo = np.where(below, mid, lo)
+            hi = np.where(below, hi, mid)
+        return np.where(zeta <= 0.0, self.z_at_0, np.where(zeta >= 1.0, 1.0, 0.5 * (lo + hi)))
+
+
+def _jump_cells(jump: _KbarJump, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every grid column zeta_b: the level s*_b of the line and the cell k_b, z_k < s*_b <= z_{k+1}
+    (the node z_{k+1} = s*_b on the line counts as "below", the grid samples' side), and
+    d_b = z_{k+1} - s*_b.  The column zeta = 1 (the corner) gets k = -1 (no cell)."""
+    z = np.linspace(0.0, 1.0, n + 1)
+    s = jump.level(z)
+    k = np.clip(np.ceil(s * n - 1e-9).astype(int) - 1, -1, n - 1)
+    k[-1] = -1
+    return s, k, z[np.clip(k + 1, 0, n)] - s
+
+
+def _cell_jump_correction(g_star: np.ndarray, g_next: np.ndarray, d: np.ndarray, h: float) -> np.ndarray:
+    """int_{s*}^{z_{k+1}} g - (h/2) g(z_{k+1}): what the trapezoid rule on the grid samples misses of
+    int g [s > s*] in the cell of s* (g linear there; O(h^3) per cell)."""
+    return (0.5 * d)[..., None] * (g_star + g_next) - 0.5 * h * g_next
 
 
 @dataclass(frozen=True)
@@ -238,8 +395,9 @@ class _ColumnRules:
     def build(kernels: ObserverKernels) -> _ColumnRules:
         z = kernels.grid
         K = kernels.K
-        rules = [_rule(float(zl), 1.0, _jump_levels(K, float(zl)), panels=16) if zl < 1.0 else (np.zeros(0), np.zeros(0))
-                 for zl in z]
+        levels = np.array([j.level(z) for j in kernels.jumps]).reshape(-1, z.size)
+        rules = [_rule(float(zl), 1.0, levels[:, b], panels=16) if zl < 1.0 else (np.zeros(0), np.zeros(0))
+                 for b, zl in enumerate(z)]
         sq = np.concatenate([r[0] for r in rules])
         wq = np.concatenate([r[1] for r in rules])
         col = np.concatenate([np.full(r[0].size, zl) for r, zl in zip(rules, z, strict=True)])
@@ -302,7 +460,10 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
         Vt -= np.einsum("aij,abjk->abik", h13, Kb)
     if plant.has("H1_4"):
         h14 = plant.block("H1_4")(Zg, Sg) * (Sg <= Zg)[:, :, None, None]
-        Vt += h14[:, :, :, :m] - _compose_lower(h14, Kb)
+        X = _compose_lower(h14, Kb)
+        if kernels.jumps:
+            X = X + _compose_jump_correction(kernels, lambda a, b: plant.block("H1_4")(a, b))
+        Vt += h14[:, :, :, :m] - X
     if plant.has("H1_5"):
         h15 = plant.block("H1_5")(Zg, Sg)
         H15s = np.asarray(plant.block("H1_5")(z[:, None], rules.s[None, :]), dtype=float)  # (N+1, S, m, n)
@@ -324,13 +485,16 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
         above = np.einsum("bs,asij,sbjk->abik", C, PbI, Vt)
         below = np.einsum("as,asij,sbjk->abik", C, PbI, Vt)
         Ft_total = Ft_total + np.where((Sg > Zg)[:, :, None, None], above, below)
+        corr = _T_w_jump_correction(kernels)
+        if corr is not None:
+            Ft_total = Ft_total + corr
     U = np.zeros((n1, n1, m, m))
     if plant.has("H1_3"):
         U = np.einsum("abij,bjk->abik", PbI, L) * (Sg >= Zg)[:, :, None, None]
     if np.any(H3):
         g = kernels.T_w(kernels.P.PTheta_zeta_at_1(z))  # (N+1, m, m)
         Ft_total = Ft_total - np.einsum("aij,bjk->abik", g, H3)
-    return ObserverCouplings(c0=c0, L=L, V=Vt, U=U, F=Ft_total, H2=H2, H3=H3)
+    return ObserverCouplings(c0=c0, L=L, V=Vt, U=U, F=Ft_total, H2=H2, H3=H3, V_jump=_coupling_jump(kernels))
 
 
 # ----------------------------------------------------------------------------- stage 3
@@ -374,7 +538,20 @@ def observer_decoupling_equations(kernels: ObserverKernels, couplings: ObserverC
     # above it, its diagonal trace U(z, z) below); V and U are interpolated up to the diagonal from
     # their own side (``_lower_kernel``: the solver differentiates the jump's trace along the line)
     Ffn = _grid_kernel(z, couplings.F) if np.any(couplings.F) else None
-    Vfn = _lower_kernel(z, couplings.V) if np.any(couplings.V) else None
+    # V = V_c + J: the jump part J (``_coupling_jump``) evaluated exactly, V_c continuous up to the
+    # diagonal and interpolated bicubically (bicubic interpolation across the jumps of K-bar is O(1)
+    # wrong in an O(h) band around each line, with a sign that depends on where the line falls)
+    Vfn = None
+    if np.any(couplings.V):
+        J = couplings.V_jump
+        if J is None:
+            Vfn = _lower_kernel(z, couplings.V)
+        else:
+            Zg, Sg = np.meshgrid(z, z, indexing="ij")
+            Vcfn = _lower_kernel(z, couplings.V - J(Zg, Sg, nodes=True) * (Sg <= Zg)[:, :, None, None])
+
+            def Vfn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+                return Vcfn(a, b) + J(a, b)
     Ufn = None
     if np.any(couplings.U):
         Ur = _lower_kernel(z, couplings.U[::-1, ::-1])  # U(a, b), b >= a, reflected onto the lower triangle
