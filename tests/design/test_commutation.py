@@ -63,6 +63,14 @@ all nodes falls faster than second order from n = 50 (spurious discontinuities o
 interpolant of K near the corners, :func:`test_stage1_hyperbolic_pde`), the closed loop more
 slowly (two representations inside the gains, :func:`test_closed_loop_actuated_boundary`).
 Runtime about 20 s (the six designs take half of it).
+
+The whole class (issue 9): ``3x2-all``, n_- = 3, n_+ = 2 with every admissible block non-zero
+(w'(1) couplings G_1^2, G_2^2 included: w~'(1) from the kernel's trace P_z(1, .)) and a full
+H_3^1, is checked line by line in ``test_whole_class_plant_*`` (measured orders in their
+docstrings), and (hypsyst) and the decoupled line also weakly for all three plants: on 3x2-all the
+nodal lines have isolated spikes from difference quotients across kinks in z, which the weak forms
+(no derivative of the transformed state) do not see.  Its closed-loop line is order 1.2 only
+(strict xfail at 1.85): README limits.
 """
 
 from __future__ import annotations
@@ -84,14 +92,45 @@ from .test_other_plants import PLANT_1X1  # n_- = n_+ = 1; G_1^5, G_2^3, G_3^{1,
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 NS = (50, 100, 200)
 
-MU_C = {"example1": 3.0, "1x1": 2.0}
-SEEDS = {"example1": 20261218, "1x1": 4}
+#: n_- = 3, n_+ = 2 with every block of (HGmat) that Definition 1 admits non-zero (G_1^1 ... G_1^5,
+#: G_2^1 ... G_2^3, G_3^1 ... G_3^3, the w'(1) couplings G_1^2, G_2^2 among them) and a full H_3^1
+#: of mixed signs: ``backstepping.random_plants.random_plant(31, form="feedback", n_minus=3,
+#: n_plus=2, blocks=FEEDBACK_BLOCKS)``, written out so that the test does not depend on the generator
+PLANT_3X2_ALL = """name = "n_- = 3, n_+ = 2, every admissible block"
+[parabolic]
+theta = ["1.94856*(1 + 0.01752*sin(3.019*z + 0.4914))", "0.993352*(1 + -0.00648*sin(2.062*z + 4.2714))", "0.552722*(1 + 0.04728*sin(1.117*z + 1.1592))"]
+F = [["0.304 + -0.076*cos(pi*z)", "0.1836 + -0.397*cos(pi*z)", "0.0564 + -0.215*cos(pi*z)"], ["-0.5952 + -0.198*cos(pi*z)", "0.931 + -0.481*cos(pi*z)", "0.2532 + 0.343*cos(pi*z)"], ["0.5448 + 0.397*cos(pi*z)", "0.42 + 0.018*cos(pi*z)", "0.424 + 0.136*cos(pi*z)"]]
+Q0 = [0.001, -0.4385, -0.0635]
+[hyperbolic]
+lambda = ["4.05216*(1 + 0.11496*cos(2.212*z))", "2.12645*(1 + -0.04752*cos(1.604*z))", "1.27302*(1 + 0.0216*cos(2.64*z))", "-3.65461*(1 + -0.09264*z)", "-5.9424*(1 + -0.0696*z)"]
+A = [["0", "-0.5532 + 0.076*z", "0.1068 + 0.1288*z", "-0.3576 + 0.396*z", "0.1416 + 0.0624*z"], ["-0.144 + -0.2864*z", "0", "0.3504 + 0.1544*z", "0.0912 + 0.1528*z", "0.498 + 0.284*z"], ["0.1992 + 0.144*z", "-0.4272 + -0.1416*z", "0", "-0.1632 + -0.368*z", "-0.126 + -0.0416*z"], ["0.3828 + 0.1024*z", "0.5856 + 0.1872*z", "0.2976 + 0.1368*z", "0", "-0.3684 + 0.0784*z"], ["-0.012 + 0.084*z", "-0.0408 + -0.2136*z", "-0.1932 + -0.0856*z", "0.1848 + -0.0656*z", "0"]]
+Qplus = [[0.906, -0.554, -0.834], [0.48, 0.942, -0.596]]
+Qminus = [[0.586, 0.496], [-0.556, 0.714], [-0.274, -0.02]]
+[coupling]
+H3_1 = [[-0.8976, -0.6688, -0.7504], [0.2624, -1.11, -0.6448], [-0.072, 0.008, 1.3536]]
+G1_1 = [["0.582 + 0.1536*z", "0.3024 + 0.438*z", "0.1236 + 0.2112*z"], ["0.3504 + 0.4776*z", "-0.1548 + 0.4092*z", "-0.2544 + 0.0024*z"], ["0.0396 + -0.1008*z", "-0.012 + 0.2388*z", "-0.5952 + 0.2184*z"], ["-0.2412 + -0.2196*z", "0.03 + 0.1488*z", "0.0996 + -0.132*z"], ["0.528 + 0.576*z", "-0.2292 + -0.3204*z", "-0.0588 + -0.096*z"]]
+G1_2 = [["-0.0765*(1 - z/2)", "0.1755*(1 - z/2)", "-0.222*(1 - z/2)"], ["-0.013*(1 - z/2)", "-0.0385*(1 - z/2)", "-0.1195*(1 - z/2)"], ["0.0005*(1 - z/2)", "-0.137*(1 - z/2)", "-0.224*(1 - z/2)"], ["0.113*(1 - z/2)", "0.046*(1 - z/2)", "0.083*(1 - z/2)"], ["0.134*(1 - z/2)", "-0.0915*(1 - z/2)", "0.219*(1 - z/2)"]]
+G1_3 = [["-0.228*sin(pi*z)", "0.1584*sin(pi*z)", "0.0252*sin(pi*z)"], ["0.1224*sin(pi*z)", "0.4428*sin(pi*z)", "-0.402*sin(pi*z)"], ["0.192*sin(pi*z)", "-0.0252*sin(pi*z)", "-0.5316*sin(pi*z)"], ["0.3612*sin(pi*z)", "0.1524*sin(pi*z)", "0.1932*sin(pi*z)"], ["0.5304*sin(pi*z)", "0.1368*sin(pi*z)", "-0.1008*sin(pi*z)"]]
+G1_4 = [["0.3696*exp(0.744*(z - zeta))", "-0.222*exp(0.802*(z - zeta))", "0.1188*exp(-0.556*(z - zeta))"], ["-0.4644*exp(-0.294*(z - zeta))", "0.4992*exp(-0.558*(z - zeta))", "-0.0336*exp(-0.016*(z - zeta))"], ["0.3888*exp(0.364*(z - zeta))", "0.0108*exp(0.542*(z - zeta))", "0.3804*exp(-0.872*(z - zeta))"], ["-0.5676*exp(0.858*(z - zeta))", "0.126*exp(-0.864*(z - zeta))", "-0.3288*exp(0.842*(z - zeta))"], ["0.354*exp(-0.048*(z - zeta))", "-0.3672*exp(-0.864*(z - zeta))", "-0.1692*exp(-0.976*(z - zeta))"]]
+G1_5 = [["-0.5016*cos(z + -0.734*zeta)", "-0.192*cos(z + -0.974*zeta)", "-0.5856*cos(z + 0.892*zeta)"], ["-0.5544*cos(z + 0.174*zeta)", "0.5616*cos(z + -0.522*zeta)", "0.1524*cos(z + -0.83*zeta)"], ["-0.3612*cos(z + 0.112*zeta)", "0.1224*cos(z + -0.22*zeta)", "-0.1248*cos(z + -0.672*zeta)"], ["-0.372*cos(z + -0.42*zeta)", "-0.2868*cos(z + 0.514*zeta)", "0.3564*cos(z + -0.93*zeta)"], ["0.2724*cos(z + 0.618*zeta)", "-0.594*cos(z + 0.83*zeta)", "0.6*cos(z + 0.748*zeta)"]]
+G2_1 = [[-0.0072, -0.4548, -0.0936], [0.3612, -0.4224, 0.2364]]
+G2_2 = [[0.0795, -0.221, 0.049], [-0.1775, 0.215, -0.056]]
+G2_3 = [["-0.0336*(1 + zeta)", "-0.078*(1 + zeta)", "-0.4092*(1 + zeta)"], ["0.2016*(1 + zeta)", "0.2424*(1 + zeta)", "0.1464*(1 + zeta)"]]
+G3_1 = [[-0.132, 0.1236, 0.0912], [-0.3144, -0.1752, 0.576], [-0.4404, 0.4752, 0.0804]]
+G3_2 = [[-0.2808, 0.1968, 0.4836], [0.1596, 0.3612, -0.2208], [-0.2112, 0.1668, 0.4092]]
+G3_3 = [["0.18*zeta^2", "0.1812*zeta^2", "-0.4092*zeta^2"], ["0.1104*zeta^2", "-0.4968*zeta^2", "-0.1836*zeta^2"], ["-0.0732*zeta^2", "-0.5712*zeta^2", "0.5496*zeta^2"]]
+"""
+
+MU_C = {"example1": 3.0, "1x1": 2.0, "3x2-all": 1.3996210728482013}
+SEEDS = {"example1": 20261218, "1x1": 4, "3x2-all": 11}
 
 
 @lru_cache(maxsize=None)
 def plant_of(name: str) -> Plant:
     if name == "example1":
         return Plant.from_toml(EXAMPLES / "paper-example-1.toml")
+    if name == "3x2-all":
+        return loads_plant(PLANT_3X2_ALL, path="<3x2-all>")
     return loads_plant(PLANT_1X1, path="<1x1>")
 
 
@@ -584,11 +623,56 @@ def hyperbolic_residual(name: str, n: int) -> tuple[np.ndarray, float]:
     M = zk.size
     T = transform_x(d.kernels.K, np.concatenate([zk, zk - DELTA, zk + DELTA]), [x, lambda s: ops.x_dot(w, x, s)], n)
     dxt = (T[0, 2 * M:] - T[0, M:2 * M]) / (2 * DELTA)
-    assert not np.any(d.couplings.d1), "w~'(1) couplings are not read here"
-    G = CouplingReader(d)(idx, rd, rd(np.ones(1))[0], np.zeros(m))
+    G = CouplingReader(d)(idx, rd, rd(np.ones(1))[0], w_tilde_flux_at_1(name, n))
     A0 = d.kernels.K.A0_tilde(zk)[:, :m, :]
     r = T[1, :M] - d.plant.Lambda(zk)[:, :m] * dxt - A0 @ x(0.0)[:m] - G
     return np.abs(r).max(axis=1), float(np.abs(T[1, :M]).max())
+
+
+@lru_cache(maxsize=None)
+def hyperbolic_weak_residual(name: str, n: int) -> float:
+    """(hypsyst) weakly: for psi_k = sin(k pi z), k = 1..TESTS, and each x_- row i,
+    R_ki = int psi_k (T_x[x_t] - ^-A~0 x~_-(0) - ^-G~_1[w~])_i + int (psi_k lambda_i)' x~_i
+    (x~_-' integrated by parts: psi_k vanishes at both ends), by the composite Simpson rule over the
+    design nodes (the design's coupling operator lives there).  No derivative of x~ is taken, so
+    the isolated O(h^2)-small discontinuities of the derivative of K's interpolant in z (the
+    nodal check's spikes, :func:`test_stage1_hyperbolic_pde`) do not enter."""
+    d = design_of(name, n)
+    ops, w, x = stage1_state(name)
+    rd = w_tilde(name, n)
+    m = d.plant.n_minus
+    z = d.kernels.grid
+    idx = np.arange(n + 1)
+    T = transform_x(d.kernels.K, z, [x, lambda s: ops.x_dot(w, x, s)], n)
+    G = CouplingReader(d)(idx, rd, rd(np.ones(1))[0], w_tilde_flux_at_1(name, n))
+    A0 = d.kernels.K.A0_tilde(z)[:, :m, :]
+    lam = [cheb_scalar(lambda s, f=f: f(z=s)) for f in d.plant.lam[:m]]
+    psi, dpsi = _test_functions("sin", z, 0), _test_functions("sin", z, 1)  # (n+1, TESTS)
+    wS = np.full(n + 1, 2.0)
+    wS[1::2] = 4.0
+    wS[0] = wS[-1] = 1.0
+    wS *= 1.0 / (3.0 * n)
+    worst = 0.0
+    for i in range(m):
+        f = T[1, :, i] - (A0 @ x(0.0)[:m])[:, i] - G[:, i]
+        dpl = dpsi * lam[i](z)[:, None] + psi * lam[i](z, 1)[:, None]
+        R = wS @ (psi * f[:, None]) + wS @ (dpl * T[0, :, i][:, None])
+        worst = max(worst, float(np.abs(R).max()))
+    return worst
+
+
+@lru_cache(maxsize=None)
+def w_tilde_flux_at_1(name: str, n: int) -> np.ndarray:
+    """w~'(1) of the stage-1 state, for the w'(1) couplings (G_1^2, G_2^2):
+    T_w[w]'(1) = w'(1) - P(1, 1) w(1) - int_0^1 P_z(1, zeta) w(zeta) dzeta with the trace P_z(1, .)
+    of the kernel (second order: :func:`test_w_tilde_flux_at_1`; the derivative of the P1
+    interpolant of P itself, the one-sided difference of T_w[w] at z = 1, is first order only)."""
+    d = design_of(name, n)
+    _, w, _ = stage1_state(name)
+    P = d.kernels.P
+    s, ws, _ = panel_rule([np.linspace(0.0, 1.0, 4 * n + 1)], 4)
+    P11 = P.P_at_1(np.array([1.0]))[0]
+    return w(1.0, 1) - P11 @ w(1.0) - np.einsum("q,qij,qj->i", ws, P.P_z_at_1(s), w(s))
 
 
 @lru_cache(maxsize=None)
@@ -646,7 +730,6 @@ class TargetData:
     def G_nodes(self) -> np.ndarray:
         d = self.d
         m = d.plant.n_minus
-        assert not np.any(d.couplings.d1)
         idx = np.arange(d.kernels.n + 1)
         return CouplingReader(d)(idx, self.wt, self.wt(1.0), self.wt(1.0, 1)[:m])
 
@@ -688,6 +771,32 @@ def decoupling_residual(name: str, n: int) -> tuple[float, float, float]:
     eps_z = td.xt(zk, 1) - dJ
     r = eps_t - d.plant.Lambda(zk)[:, :m] * eps_z - gamma0(d, zk) @ eps0
     return float(np.abs(r).max()), float(np.abs(eps_t).max()), float(np.abs(td.wt(1.0) - H @ eps0).max())
+
+
+@lru_cache(maxsize=None)
+def decoupling_weak_residual(name: str, n: int) -> float:
+    """The decoupled eps_- equation of :func:`decoupling_residual` weakly, on the whole of (0, 1):
+    max_{k, i} |int psi_k (eps_-,t - Gamma_0 eps_-(0))_i + int (psi_k lambda_i)' eps_-,i| for
+    psi_k = sin(k pi z) (eps_-' integrated by parts), on the stage-2 rule (panels at the levels of
+    N, sqrt substitutions at 0 and below the breaks).  Unlike the nodal line it needs no difference
+    quotient of int N w~ (whose z-grid is graded and crosses the moving line: isolated nodal spikes
+    where the coefficients of (Ke:fs) kink in z)."""
+    td = target_data(name, n)
+    d = td.d
+    m = d.plant.n_minus
+    zq, wq = outer_rule(name, n)
+    J = outer_J(name, n)
+    eps, eps_t = td.xt(zq) - J[0, :-2], td.xt_dot(zq) - J[1, :-2]
+    eps0 = td.xt(0.0) - J[0, -2]
+    lam = [cheb_scalar(lambda s, f=f: f(z=s)) for f in d.plant.lam[:m]]
+    psi, dpsi = _test_functions("sin", zq, 0), _test_functions("sin", zq, 1)
+    g0 = gamma0(d, zq) @ eps0
+    worst = 0.0
+    for i in range(m):
+        dpl = dpsi * lam[i](zq)[:, None] + psi * lam[i](zq, 1)[:, None]
+        R = wq @ (psi * (eps_t[:, i] - g0[:, i])[:, None]) + wq @ (dpl * eps[:, i][:, None])
+        worst = max(worst, float(np.abs(R).max()))
+    return worst
 
 
 def adjoint_weights(Q, zeta: np.ndarray, g) -> np.ndarray:  # type: ignore[no-untyped-def]
@@ -978,3 +1087,86 @@ def test_closed_loop_actuated_boundary(name: str) -> None:
     # (before the fixes: 7.2e-5, 2.5e-5, 7.1e-6 (1.67) and 3.2e-4, 8.5e-5, 3.2e-5 (1.65))
     _falls(errs, order, 1.85)
     assert errs[-1] < 3e-5
+
+
+# ------------------------------------------- weak forms of the nodal lines, and the whole class
+
+ALL_CASES = CASES + [pytest.param("3x2-all", id="3x2-all")]
+
+
+@pytest.mark.parametrize("name", ALL_CASES)
+def test_stage1_hyperbolic_pde_weakly(name: str) -> None:
+    """(hypsyst) weakly against sin(k pi z) (:func:`hyperbolic_weak_residual`): no derivative of
+    x~ is taken.  Measured (n = 50, 100, 200): example 1 and 1x1 in the comments below; 3x2-all
+    1.6e-4, 2.8e-5, 6.9e-6 (order 2.28), where the nodal line of :func:`test_stage1_hyperbolic_pde`
+    has isolated spikes (9.5e-3, 6.6e-4, 1.9e-3 at z = 0.72 alone, present without any coupling:
+    the derivative in z of K's interpolant in row 2 is noisy there, 1e-2 at n = 100, 2e-3 at 200)."""
+    errs = [hyperbolic_weak_residual(name, n) for n in NS]
+    order = _report(f"{name} (hypsyst) weak", errs)
+    _falls(errs, order, 1.85)
+
+
+@pytest.mark.parametrize("name", ALL_CASES)
+def test_stage2_decoupling_weakly(name: str) -> None:
+    """The decoupled eps_- equation weakly on (0, 1) (:func:`decoupling_weak_residual`)."""
+    errs = [decoupling_weak_residual(name, n) for n in NS]
+    order = _report(f"{name} decoupled eps_- equation, weak", errs)
+    _falls(errs, order, 1.85)
+
+
+def test_whole_class_plant_has_every_admissible_block() -> None:
+    from backstepping.random_plants import FEEDBACK_BLOCKS
+
+    plant = plant_of("3x2-all")
+    assert (plant.n_minus, plant.n_plus) == (3, 2) and plant.strict_feedback().holds
+    assert all(plant.has(b) for b in FEEDBACK_BLOCKS)
+    H = plant.block("H3_1").value()
+    assert np.all(H != 0.0) and np.any(H < 0) and np.any(H > 0)
+
+
+def test_whole_class_plant_stage_by_stage() -> None:
+    """The stage-wise commutation on the 3x2 plant with every admissible block (n = 50, 100, 200).
+    Measured: (parasyst) weak 1.2e-3, 4.0e-4, 1.1e-4 (1.74; sin) and 1.1e-3, 3.9e-4, 9.5e-5 (1.76;
+    cos) -- the P kernel of this 3-state plant converges at 1.7 (as example 1's does by region,
+    tests/kernels/test_parabolic.py); Dirichlet (parasys3t) 8.6e-5, 2.1e-5, 5.0e-6 (2.05);
+    (hyprfref3t) 8.7e-6, 2.3e-6, 5.3e-7 (2.02); (hypsysttf) weak, the whole stage, 7.3e-4, 2.1e-4,
+    5.0e-5 (1.93), Q alone 1.0e-4, 4.2e-5, 4.1e-6 (2.3); (hypsyst) and the decoupled line weakly
+    in the tests above."""
+    name = "3x2-all"
+    sin = [parabolic_weak_residual(name, n, "sin") for n in NS]
+    cos = [parabolic_weak_residual(name, n, "cos") for n in NS]
+    _falls(sin, _report(f"{name} (parasyst) weak, sin", sin), 1.65)
+    _falls(cos, _report(f"{name} (parasyst) weak, cos", cos), 1.65)
+    assert max(neumann_residual(name, n) for n in NS) < 1e-8
+    dirichlet = [dirichlet_residual(name, n) for n in NS]
+    _falls(dirichlet, _report(f"{name} (parasys3t) Dirichlet", dirichlet), 1.85)
+    inp = [input_residual(name, n) for n in NS]
+    _falls(inp, _report(f"{name} (hyprfref3t)", inp), 1.85)
+    assert max(decoupling_residual(name, n)[2] for n in NS) < 1e-8  # (parasys3ttf) by (feqic)
+    chain = [cascade_weak_residual(name, n) for n in NS]
+    alone = [cascade_only_residual(name, n) for n in NS]
+    _falls(chain, _report(f"{name} (hypsysttf) weak, the whole stage", chain), 1.85)
+    _falls(alone, _report(f"{name} (hypsysttf) weak, Q alone", alone), 2.0)
+
+
+def test_whole_class_plant_closed_loop_actuated_boundary() -> None:
+    """(hyprfref3ttf) with the gains on the 3x2 plant with every block: measured 1.09e-4, 4.5e-5,
+    2.0e-5 (order 1.21; a finer quadrature in this test changes them by < 3e-8).  The gain
+    functional int k_w w converges at second order (7.7e-4, 2.0e-4, 5.2e-5 between n and 2n), int
+    k_x x does not (7.2e-5, 2.2e-5, 1.2e-5): the regular part of Q(1, .) below the interior
+    singular point zeta* of its upper entries converges at order 1.5 only (0.01351, 0.01214,
+    0.01168 at 1e-4 below zeta* = 0.6251 of Q_23 for n = 100, 200, 400): the cascade kernel's
+    trace there, a known limit (README).  The closed-loop eigenvalues of this plant still converge
+    at order 1.9 (lambda_1 relative error 3.2e-3, 8.9e-4, 3.0e-4, 7.6e-5 for N = 50 .. 400)."""
+    out = [closed_loop_residual("3x2-all", n) for n in NS]
+    errs = [o[0] for o in out]
+    order = _report("3x2-all (hyprfref3ttf) closed loop", errs)
+    _falls(errs, order, 1.1)
+    assert errs[-1] < 3e-5
+
+
+@pytest.mark.xfail(strict=True, reason="k_x's reading of Q(1, .) below interior singular points converges at "
+                   "order ~1.5 on this plant (README limits); flips when that is fixed")
+def test_whole_class_plant_closed_loop_actuated_boundary_is_second_order() -> None:
+    errs = [closed_loop_residual("3x2-all", n)[0] for n in NS]
+    _falls(errs, observed_order(NS, errs), 1.85)
