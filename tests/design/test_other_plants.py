@@ -504,3 +504,16 @@ def test_whole_class_designs_verify_themselves(m: int, p: int, seed: int) -> Non
     v = d.verification
     print(rp.label, v.summary(), v.errors)
     assert v.passed, (rp.label, v.summary(), rp.text)
+
+
+def test_gains_are_finite_where_a_jump_of_K_meets_a_singular_point_of_Q() -> None:
+    """Regression (issue 9): a 3x0 plant with a full H_3^1 (random seed 1010) whose jump level of
+    ^-K(., zeta*) and the singular point zeta* = 0.5108 of Q_12(1, .) coincide up to rounding; the
+    quadrature piece between them (~1e-16 long) put every node onto the singular point, k_x got NaN
+    at zeta* = 0.3559 and the closed loop's LU failed ("Factor is exactly singular", which
+    ``simulate --mu-c`` reported as exit 1).  Now: finite gains, the loop closes and verifies."""
+    rp = random_plant(1010, form="feedback")
+    assert (rp.plant.n_minus, rp.plant.n_plus) == (3, 0)
+    d = design_state_feedback(rp.plant, mu_c=rp.mu, n=100)
+    assert np.all(np.isfinite(d.k_x.values)) and np.all(np.isfinite(d.k_w.values))
+    assert d.verification.passed, d.verification.summary()  # measured 1.8e-4
