@@ -1160,11 +1160,14 @@ def test_design_file_keeps_interior_singular_points_of_k_x(tmp_path: Path) -> No
     plant_file = tmp_path / "p.toml"
     plant_file.write_text(PLANT_2X1_UPPER)
     out = tmp_path / "d.nc"
-    assert main(["design", str(plant_file), "--mu-c", "3", "--out", str(out), "--n", "60"]) == 0
+    # N = 200: this plant's design converges slowly (its k_x has an interior singular point; relative
+    # error of the closed loop 1.5e-2, 5.9e-3, 2.1e-3 at N = 60, 100, 200): at N = 60 it fails its
+    # own verification (exit 3), as it should
+    assert main(["design", str(plant_file), "--mu-c", "3", "--out", str(out), "--n", "200"]) == 0
     d = results.read_design(out)
     assert "k_x_singular_points" in d.variables
     _, kx_back = gains_from_design(d.z, d["k_w"], d["k_x"], d["k_x_singular"], d["k_x_singular_points"])
-    design = design_state_feedback(loads_plant(PLANT_2X1_UPPER), mu_c=3.0, n=60)
+    design = design_state_feedback(loads_plant(PLANT_2X1_UPPER), mu_c=3.0, n=200)
     (b0, c0), = design.k_x.singular_points
     (b1, c1), = kx_back.singular_points
     assert b0 == b1 and np.array_equal(c0, c1) and np.any(c0)
