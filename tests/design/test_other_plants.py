@@ -45,7 +45,7 @@ from backstepping.design.state_feedback import design_state_feedback
 from backstepping.design.target import mu_max, target_eigenvalues
 from backstepping.design.verification import verify_spectrum
 from backstepping.plantfile import loads_plant
-from backstepping.random_plants import random_plant
+from backstepping.random_plants import _matrix, _num, _q, random_plant  # the plant-file text helpers
 from backstepping.simulate import SimulationOptions, simulate_state_feedback
 from backstepping.simulate.feedback import close_loop, feedback_matrix
 from backstepping.simulate.system import discretise
@@ -299,18 +299,6 @@ def test_closed_loop_simulation_decays_at_alpha_c(case: Case) -> None:
 
 
 # --------------------------------------------------------------------- (3) random plants
-
-
-def _num(x: float) -> str:
-    return f"{x:.6g}"
-
-
-def _matrix(rows: list[list[str]]) -> str:
-    return "[" + ", ".join("[" + ", ".join(r) + "]" for r in rows) + "]"
-
-
-def _q(s: str) -> str:
-    return f'"{s}"'
 
 
 def random_coefficients(draw, m: int, p: int):  # type: ignore[no-untyped-def]
