@@ -35,7 +35,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from backstepping.design.observer import design_observer
-from backstepping.design.target import target_eigenvalues
+from backstepping.design.target import mu_max, target_eigenvalues
 from backstepping.plantfile import load_plant, loads_plant
 from backstepping.simulate.observer import observer_error_system
 from backstepping.simulate.system import discretise
@@ -113,6 +113,42 @@ x = ["sin(pi*z)", "z", "1 - z"]
 """
 
 
+#: n_- = 2, n_+ = 0: a non-diagonal G_3^2 with H_1^1, H_1^3, H_1^4 entries above and below the
+#: diagonal (the issue's class; H_3 = 0).  K-bar_21 jumps across the line from (1, 1) to (0.51, 0).
+OBS_2X0_H1 = """
+name = "observer: n_- = 2, non-diagonal G_3^2, H_1^1, H_1^3, H_1^4"
+[parabolic]
+theta = ["1.5 + 0.3*z^2", "0.8 - 0.2*sin(pi*z)"]
+F = [["1 + z", "0.5*cos(pi*z)"], ["exp(-z)", "2 - z^2"]]
+Q0 = [0.5, -0.4]
+[hyperbolic]
+lambda = ["4 + cos(z)", "2 + z/2"]
+A = [["0", "1 + z"], ["-0.5*exp(z)", "0"]]
+[coupling]
+G3_2 = [[1, 0.4], [-0.3, 1.2]]
+H1_1 = [["0.5", "0.3*z"], ["-0.4", "0.2"]]
+H1_3 = [["0.5*sin(pi*z)", "0.3"], ["-0.4", "0.2*z"]]
+H1_4 = [["0.5*exp(z-zeta)", "0.3"], ["-0.4", "0.2*z"]]
+"""
+
+#: n_- = 3, n_+ = 0: the same blocks, full 3 x 3 (three jump lines of K-bar meet at (1, 1)).
+OBS_3X0_H1 = """
+name = "observer: n_- = 3, non-diagonal G_3^2, H_1^1, H_1^3, H_1^4"
+[parabolic]
+theta = ["2.0 + 0.2*sin(2*z)", "1.0 + 0.1*z", "0.5 - 0.05*cos(3*z)"]
+F = [["1 + z", "0.5*cos(pi*z)", "0.3"], ["exp(-z)", "1.5 - z^2", "-0.4*z"], ["0.2", "0.3*sin(z)", "1"]]
+Q0 = [0.5, -0.4, 0.3]
+[hyperbolic]
+lambda = ["5 + cos(z)", "3 + z/2", "1.5 + 0.2*z"]
+A = [["0", "0.5 + z", "0.3"], ["-0.5*exp(z)", "0", "0.4*z"], ["0.2", "-0.3", "0"]]
+[coupling]
+G3_2 = [[1, 0.4, -0.2], [-0.3, 1.2, 0.3], [0.25, -0.35, 0.9]]
+H1_1 = [["0.5", "0.3*z", "-0.2"], ["-0.4", "0.2", "0.3*z"], ["0.3", "-0.5*z", "0.4"]]
+H1_3 = [["0.5*sin(pi*z)", "0.3", "-0.2"], ["-0.4", "0.2*z", "0.5"], ["0.3*z", "-0.4", "0.3*sin(pi*z)"]]
+H1_4 = [["0.5*exp(z-zeta)", "0.3", "0.2*z"], ["-0.4", "0.2*z", "-0.3*zeta"], ["0.4", "0.5*exp(zeta-z)", "-0.3"]]
+"""
+
+
 def _finite_eigenvalues(M, A, count: int) -> np.ndarray:  # type: ignore[no-untyped-def]
     ev = sla.eig(A.toarray(), M.toarray(), right=False)
     ev = ev[np.isfinite(ev)]
@@ -157,6 +193,27 @@ def test_other_plants_error_eigenvalues(key: str, mu_o: float, n_x: int) -> None
     assert abs(ev[0].real - target[0]) / abs(target[0]) < 2e-3, (ev, target)
     # the next eigenvalue lies at or left of the target's second (or of the spurious transport modes)
     assert ev[1].real < target[0] - 1.0
+
+
+@pytest.mark.parametrize("key", ["OBS_2X0_H1", "OBS_3X0_H1"])
+def test_non_diagonal_G32_with_H1_couplings(key: str) -> None:
+    """The issue's class: non-diagonal G_3^2 with H_1^1, H_1^3, H_1^4 (mu_o = mu_max + 2, alpha_o = -2).
+
+    lambda_1 within 1e-3 (absolute) of alpha_o at N = 200.  Measured (this test's n_w = 24/48
+    Richardson, n_x = 192): 2x0 -2.1e-3 -> -3.8e-4, 3x0 -2.0e-3 -> +1.2e-4 (before -> after the
+    jump part of V was split off, ``docs/methods-observer.md`` section 7).  With the simulator's
+    error removed (n_w = 96/192 Richardson, n_x = 1536) the error at N = 100, 200, 400 is
+    2x0: -1.02e-3, -3.07e-4, -1.44e-4 (before: +3.1e-3, -2.0e-3, -1.9e-2, no convergence);
+    3x0: +2.22e-4, +8.64e-5, +2.23e-5 (before: +5.4e-3, -2.0e-3 at N = 100, 200)."""
+    plant = loads_plant(globals()[key])
+    mu_o = float(np.round(mu_max(plant) + 2.0, 6))
+    plant, d = _design(key, mu_o, 200)
+    target = target_eigenvalues(plant, count=2) - mu_o
+    ev = error_spectrum(plant, d.gains, n_x=192, count=2)
+    assert abs(ev[0].imag) < 1e-9
+    assert abs(ev[0].real - d.alpha_o) < 1e-3, (ev, target)
+    # the second target eigenvalue is there, to the simulator's grid error (measured 7e-4, 2.2e-3)
+    assert abs(ev[1] - target[1]) < 5e-3, (ev, target)
 
 
 def test_alpha_o_refusals() -> None:
@@ -204,8 +261,6 @@ def random_observer_plants(draw, n_plus: st.SearchStrategy[int]):  # type: ignor
             lines.append(f"{name} = {_matrix([[entry() for _ in range(cols)] for _ in range(m)])}")
     text = "\n".join(lines) + "\n"
     plant = loads_plant(text, path="<random>")
-    from backstepping.design.target import mu_max
-
     mu_o = mu_max(plant) + u(1.0, 3.0)
     return text, plant, mu_o
 
