@@ -31,7 +31,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from backstepping.design.observer import design_observer
@@ -232,17 +232,20 @@ from .test_other_plants import _RANDOM_SETTINGS, _matrix, _num, _q, random_coeff
 
 
 @st.composite
-def random_observer_plants(draw, n_plus: st.SearchStrategy[int]):  # type: ignore[no-untyped-def]
+def random_observer_plants(draw, n_plus: st.SearchStrategy[int], n_minus: st.SearchStrategy[int] | None = None):  # type: ignore[no-untyped-def]
     """A plant of the class in strict feedforward form: smooth coefficients with the orderings of
-    Section II, small couplings in a random subset of the blocks an observer admits, a full
-    invertible G_3^2 and a mu_o with alpha_o in [-3, -1]."""
-    m = draw(st.integers(1, 2))
+    Section II, small couplings in a random subset of every block an observer admits (H_1^1 ...
+    H_1^5, H_2^1 ... H_2^3, H_3^1 ... H_3^3), an invertible G_3^2 of any sign pattern (diagonal
+    entries of either sign, off-diagonal entries up to 0.5 above and below, condition number below
+    20) and a mu_o with alpha_o in [-3, -1].  n_- in 1..4 unless ``n_minus`` is given."""
+    m = draw(n_minus if n_minus is not None else st.integers(1, 4))
     p = draw(n_plus)
     n = m + p
     u, lines = random_coefficients(draw, m, p)
-    G = [[_num((1 if draw(st.booleans()) else -1) * u(0.6, 1.8)) if i == j else _num(u(-0.5, 0.5))
-          for j in range(m)] for i in range(m)]
-    lines += ["[coupling]", f"G3_2 = {_matrix(G)}"]
+    G = np.array([[(1 if draw(st.booleans()) else -1) * u(0.6, 1.8) if i == j else u(-0.5, 0.5)
+                   for j in range(m)] for i in range(m)])
+    assume(np.linalg.cond(G) < 20.0)
+    lines += ["[coupling]", f"G3_2 = {_matrix([[_num(x) for x in row] for row in G])}"]
     s = 0.6
     blocks = {
         "H1_1": (m, lambda: _q(f"{_num(u(-s, s))} + {_num(u(-s, s))}*z")),
@@ -251,6 +254,7 @@ def random_observer_plants(draw, n_plus: st.SearchStrategy[int]):  # type: ignor
         "H1_4": (n, lambda: _q(f"{_num(u(-s, s))}*exp({_num(u(-1, 1))}*(z - zeta))")),
         "H1_5": (n, lambda: _q(f"{_num(u(-s, s))}*cos(z + {_num(u(-1, 1))}*zeta)")),
         "H2_1": (m, lambda: _num(u(-s, s))),
+        "H2_2": (p, lambda: _num(u(-s, s))),
         "H2_3": (n, lambda: _q(f"{_num(u(-s, s))}*(1 + zeta)")),
         "H3_1": (m, lambda: _num(u(-1.5, 1.5))),
         "H3_2": (p, lambda: _num(u(-s, s))),
@@ -282,6 +286,6 @@ def _check_random_observer(text: str, plant, mu_o: float) -> None:  # type: igno
 
 
 @_RANDOM_SETTINGS
-@given(random_observer_plants(st.integers(0, 2)))
+@given(random_observer_plants(st.integers(0, 3)))
 def test_random_plants_error_eigenvalue_is_alpha_o(example) -> None:  # type: ignore[no-untyped-def]
     _check_random_observer(*example)
