@@ -289,3 +289,18 @@ def _check_random_observer(text: str, plant, mu_o: float) -> None:  # type: igno
 @given(random_observer_plants(st.integers(0, 3)))
 def test_random_plants_error_eigenvalue_is_alpha_o(example) -> None:  # type: ignore[no-untyped-def]
     _check_random_observer(*example)
+
+
+def test_observer_gains_are_finite_where_a_jump_level_meets_a_singular_point() -> None:
+    """Regression (issue 9): a 4x2 plant (random seed 1020) whose jump level of K-bar and an interior
+    singular point b = 0.4692 of ^-L~ coincide up to rounding; the quadrature piece between them put
+    its nodes onto b and L was NaN at z = 0.8569 ("Factor is exactly singular" in the error system).
+    Now finite, and the error system verifies (measured 4.7e-3 at N = 80, 9.4e-4 at N = 200)."""
+    from backstepping.random_plants import random_plant
+
+    rp = random_plant(1020, form="feedforward")
+    assert (rp.plant.n_minus, rp.plant.n_plus) == (4, 2)
+    d = design_observer(rp.plant, mu_o=rp.mu, n=80)
+    for g in (d.gains.L_w, d.gains.L):
+        assert np.all(np.isfinite(g.values))
+    assert d.verification.passed, d.verification.summary()

@@ -68,8 +68,13 @@ def _smoothstep_rule(lo: float, hi: float, panels: int, order: int = 8) -> tuple
 
 
 def _rule(lo: float, hi: float, breaks: np.ndarray, panels: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_smoothstep_rule` on each piece of [lo, hi] cut at ``breaks``."""
-    pts = np.unique(np.concatenate([[lo, hi], breaks[(breaks > lo) & (breaks < hi)]]))
+    """:func:`_smoothstep_rule` on each piece of [lo, hi] cut at ``breaks``; breaks a rounding
+    error apart (a jump level of K-bar at a singular point of ^-L~) are one, the last of them: a
+    piece ~1e-14 long puts its nodes onto its ends, where ^-L~ may be singular (NaN in L)."""
+    from .state_feedback import _merge_close
+
+    inner = _merge_close(np.unique(breaks[(breaks > lo) & (breaks < hi)]), 1e-12 * max(hi - lo, 1e-300))
+    pts = np.unique(np.concatenate([[lo, hi], inner]))
     ss, ws = [], []
     for a, b in zip(pts[:-1], pts[1:], strict=True):
         if b - a <= 1e-14:
@@ -830,6 +835,11 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200, verify: bool = T
     terms = np.einsum("s,sij,sjk->sik", wq, np.nan_to_num(K.K_bar(zq_all, sq)), Lt(sq))
     owner = np.concatenate([np.full(r[0].size, q) for q, r in enumerate(rules)])
     np.subtract.at(Lb, owner, terms)
+    for name, values, where in (("L_w", Lw, z), ("L", Lb, absc)):
+        if not np.all(np.isfinite(values)):  # never hand out a NaN gain
+            bad = np.argwhere(~np.isfinite(values))[0]
+            raise FloatingPointError(f"the gain {name} is not finite at z = {where[bad[0]]:.12g} (entry {bad[1] + 1}, "
+                                     f"{bad[2] + 1}): an internal quadrature error, please report the plant")
     L_sing = np.zeros((ntot, m))
     L_sing[:m] = cL
     L_points = []
