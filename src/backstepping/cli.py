@@ -573,10 +573,10 @@ def _verification_status(verifications: Sequence[Any], *, written: str) -> int:
     failed = [v for v in verifications if v is not None and not v.passed]
     for v in failed:
         what = {"controller": "the state feedback", "observer": "the observer"}[v.loop]
-        lead = v.rightmost[0]
-        _error(f"{what} failed its verification: rightmost eigenvalue {lead.real:.6g}{lead.imag:+.3g}j against the "
-               f"target {v.target[0]:.6g} (relative error {v.relative_error:.2e} > tolerance {v.tolerance:.0e}); "
-               f"{written} was written for inspection", sys.stderr)
+        lead = f"{v.rightmost[0].real:.6g}{v.rightmost[0].imag:+.3g}j" if v.rightmost.size else "none found"
+        _error(f"{what} failed its verification: rightmost eigenvalue {lead} against the target {v.target[0]:.6g} "
+               f"(relative error {v.relative_error:.2e} > tolerance {v.tolerance:.0e}); {written} was written "
+               f"for inspection", sys.stderr)
     return EXIT_VERIFICATION if failed else EXIT_OK
 
 

@@ -94,12 +94,15 @@ class SpectrumVerification:
 
     def as_json(self) -> dict[str, Any]:
         """The ``verification`` entry of ``design --json`` (``docs/verification.md``)."""
+        def num(x: float) -> float | None:  # JSON has no inf/NaN: null where the check found nothing
+            return float(x) if np.isfinite(x) else None
+
         return {
             "rightmost": [[float(e.real), float(e.imag)] for e in self.rightmost],
             "target": [float(t) for t in self.target],
-            "errors": [float(e) for e in self.errors],
+            "errors": [num(e) for e in self.errors],
             "compared": int(self.compared),
-            "relative_error": float(self.relative_error),
+            "relative_error": num(self.relative_error),
             "tolerance": float(self.tolerance),
             "passed": bool(self.passed),
         }
@@ -107,6 +110,8 @@ class SpectrumVerification:
     def summary(self) -> str:
         """One line for the text output."""
         what = {"controller": "closed loop", "observer": "observer error system"}[self.loop]
+        if self.rightmost.size == 0:
+            return f"verification of the {what} FAILED: no finite eigenvalue found near the targets"
         lead = self.rightmost[0]
         verdict = "passed" if self.passed else "FAILED"
         lead_s = f"{lead.real:.4f}" + (f"{lead.imag:+.3f}j" if abs(lead.imag) > 1e-9 else "")
