@@ -134,8 +134,10 @@ def pencil_eigenvalues_near(M: sp.spmatrix, A: sp.spmatrix, shifts: np.ndarray, 
         lu = spla.splu(sp.csc_matrix(A - sigma * Mc, dtype=dtype))
         op = spla.LinearOperator(A.shape, matvec=lambda v, lu=lu: lu.solve(Mc @ v), dtype=dtype)  # type: ignore[misc]
         kk = min(k, A.shape[0] - 2)
+        # a fixed start vector: ARPACK's default is random, and the check must be reproducible
+        v0 = np.random.default_rng(20261222).standard_normal(A.shape[0]).astype(dtype)
         mu = spla.eigs(op, k=kk, which="LM", return_eigenvectors=False, tol=1e-12,
-                       ncv=min(A.shape[0] - 1, max(2 * kk + 1, 20)))
+                       ncv=min(A.shape[0] - 1, max(2 * kk + 1, 20)), v0=v0)
         mu = mu[np.abs(mu) > 1e-12]
         out.append(sigma + 1.0 / mu)
     ev = np.concatenate(out) if out else np.zeros(0, complex)
