@@ -31,7 +31,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from hypothesis import assume, given, seed, settings
+from hypothesis import assume, given, seed
 from hypothesis import strategies as st
 
 from backstepping.design.observer import design_observer
@@ -297,9 +297,9 @@ def _check_random_observer(text: str, plant, mu_o: float) -> None:  # type: igno
         assert ev[1].real < d.alpha_o - 0.3, text
 
 
-# an explicit seed, not ``derandomize``: the derandomised draws depend on where the test file lies
+# an explicit seed (``_RANDOM_SETTINGS``): derandomised draws depended on where the test file lies
 # (a clean clone in CI drew other plants than this checkout)
-@settings(_RANDOM_SETTINGS, derandomize=False)
+@_RANDOM_SETTINGS
 @seed(20261222)
 @given(random_observer_plants(st.integers(0, 3)))
 def test_random_plants_error_eigenvalue_is_alpha_o(example) -> None:  # type: ignore[no-untyped-def]

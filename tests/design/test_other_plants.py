@@ -37,7 +37,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 
 from backstepping.analysis import fit_rate
@@ -389,18 +389,22 @@ def _check_random_plant(text: str, plant, mu_c: float) -> None:  # type: ignore[
     assert fine[1].real < alpha - 0.3, text
 
 
-# no shrinking: each example costs a design (~1 s); a failure is reported as drawn
-_RANDOM_SETTINGS = settings(max_examples=5, deadline=None, derandomize=True, database=None,
+# no shrinking: each example costs a design (~1 s); a failure is reported as drawn.  Each test
+# carries an explicit @seed: ``derandomize`` derives its seed from the test's location, so a clean
+# clone elsewhere (CI) would draw other plants than this checkout
+_RANDOM_SETTINGS = settings(max_examples=5, deadline=None, derandomize=False, database=None,
                             phases=(Phase.explicit, Phase.generate), suppress_health_check=[HealthCheck.too_slow])
 
 
 @_RANDOM_SETTINGS
+@seed(20261222)
 @given(random_plants(st.integers(1, 2)))
 def test_random_plants_rightmost_eigenvalue_is_alpha_c(example) -> None:  # type: ignore[no-untyped-def]
     _check_random_plant(*example)
 
 
 @_RANDOM_SETTINGS
+@seed(20261222)
 @given(random_plants(st.just(0)))
 def test_random_plants_without_x_plus_rightmost_eigenvalue_is_alpha_c(example) -> None:  # type: ignore[no-untyped-def]
     _check_random_plant(*example)
