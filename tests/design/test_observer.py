@@ -31,7 +31,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from hypothesis import assume, given, seed
+from hypothesis import assume
 from hypothesis import strategies as st
 
 from backstepping.design.observer import design_observer
@@ -228,7 +228,7 @@ def test_alpha_o_refusals() -> None:
 
 
 # ------------------------------------------------------------------------------ random plants
-from .test_other_plants import _RANDOM_SETTINGS, _matrix, _num, _q, random_coefficients  # noqa: E402
+from .test_other_plants import _matrix, _num, _q, random_coefficients  # noqa: E402
 
 
 @st.composite
@@ -297,13 +297,62 @@ def _check_random_observer(text: str, plant, mu_o: float) -> None:  # type: igno
         assert ev[1].real < d.alpha_o - 0.3, text
 
 
-# an explicit seed (``_RANDOM_SETTINGS``): derandomised draws depended on where the test file lies
-# (a clean clone in CI drew other plants than this checkout)
-@_RANDOM_SETTINGS
-@seed(20261222)
-@given(random_observer_plants(st.integers(0, 3)))
-def test_random_plants_error_eigenvalue_is_alpha_o(example) -> None:  # type: ignore[no-untyped-def]
-    _check_random_observer(*example)
+#: the random plants of the suite: hypothesis draws (even with derandomize, even with @seed) came
+#: out different in a clean clone than in this checkout, so CI ran plants nobody had measured; the
+#: plants are drawn by ``backstepping.random_plants`` (numpy-seeded: the same everywhere) instead,
+#: (seed, n_-, n_+) with every admissible block present with probability 1/2.  ``random_observer_plants``
+#: stays for exploratory runs (``--hypothesis-seed``).  Measured at N = 80 (relative error of the
+#: design's own check): 1000 7.5e-5 (1x2), 1013 5.8e-4 (1x3), 1004 2.2e-3 (3x0); this test's dense spectrum: 7.3e-5, 5.7e-4, 8.1e-4, 2.2e-4 (1019, 2x0), 3.1e-4 (1006, 3x1)
+OBSERVER_SAMPLE = [1000, 1013, 1004, 1019, 1006]
+
+
+@pytest.mark.parametrize("seed_", OBSERVER_SAMPLE, ids=[f"seed{s}" for s in OBSERVER_SAMPLE])
+def test_random_plants_error_eigenvalue_is_alpha_o(seed_: int) -> None:
+    from backstepping.random_plants import random_plant
+
+    rp = random_plant(seed_, form="feedforward")
+    _check_random_observer(rp.text, rp.plant, rp.mu)
+
+
+#: a 2x0 plant (H_1^1, H_1^5, H_2^1, H_3^3, G_3^2 with a negative diagonal) that a clean-clone CI
+#: run drew: its error system is unstable (rightmost eigenvalue +2.32 -+ 5.07j at N = 80,
+#: +1.16 -+ 13.7j at N = 200, against alpha_o = -1.544; +4.7 -+ 13.3j with the code of the start of
+#: 2026-12-22, before the self-check existed: silently wrong then).  Open (README limits): the check
+#: must flag it, and "is right" is a strict xfail.
+OBS_2X0_UNSTABLE = """
+[parabolic]
+theta = ["0.8*(1 + 0.024*sin(1.867*z + 0.4851))", "0.431593*(1 + -0.01536*sin(3.328*z + 2.2743))"]
+F = [["2.275 + -0.167*cos(pi*z)", "-0.5832 + -0.337*cos(pi*z)"], ["-0.1032 + -0.416*cos(pi*z)", "2.263 + 0.144*cos(pi*z)"]]
+Q0 = [0.223, 0.1975]
+[hyperbolic]
+lambda = ["6*(1 + -0.09672*cos(2.384*z))", "3.74813*(1 + -0.11976*cos(1.392*z))"]
+A = [["0", "-0.2784 + -0.3696*z"], ["-0.582 + -0.1624*z", "0"]]
+[coupling]
+G3_2 = [[-1.3116, 0.211], [-0.176, -1.3728]]
+H1_1 = [["-0.042 + -0.3252*z", "-0.4944 + -0.4884*z"], ["-0.2724 + -0.1416*z", "0.2976 + -0.0036*z"]]
+H1_5 = [["-0.366*cos(z + 0.31*zeta)", "-0.5244*cos(z + -0.522*zeta)"], ["-0.504*cos(z + -0.344*zeta)", "-0.24*cos(z + -0.958*zeta)"]]
+H2_1 = [[0.0456, 0.384], [-0.0216, 0.3468]]
+H3_3 = [["-0.2412*zeta^2", "-0.6*zeta^2"], ["-0.5604*zeta^2", "-0.588*zeta^2"]]
+"""
+
+
+def _unstable_2x0():  # type: ignore[no-untyped-def]
+    from backstepping.design.target import mu_max
+
+    plant = loads_plant(OBS_2X0_UNSTABLE, path="<2x0 unstable>")
+    return plant, mu_max(plant) + 1.544
+
+
+def test_a_wrong_observer_is_flagged_by_its_own_check() -> None:
+    plant, mu_o = _unstable_2x0()
+    v = design_observer(plant, mu_o=mu_o, n=80).verification
+    assert not v.passed and v.rightmost[0].real > 0.0, v.summary()
+
+
+@pytest.mark.xfail(strict=True, reason="open (issue 9): the observer of this 2x0 plant gives an unstable error system")
+def test_observer_of_the_unstable_2x0_plant_is_right() -> None:
+    plant, mu_o = _unstable_2x0()
+    assert design_observer(plant, mu_o=mu_o, n=80).verification.passed
 
 
 def test_observer_gains_are_finite_where_a_jump_level_meets_a_singular_point() -> None:
