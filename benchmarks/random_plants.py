@@ -26,7 +26,6 @@ from backstepping.random_plants import random_plant
 def run(kind: str, *, count: int, n: int, seed0: int) -> list[dict]:
     from backstepping.design.observer import design_observer
     from backstepping.design.state_feedback import design_state_feedback
-    from backstepping.design.verification import verify_observer
 
     rows = []
     for k in range(count):
@@ -35,19 +34,15 @@ def run(kind: str, *, count: int, n: int, seed0: int) -> list[dict]:
         started = time.perf_counter()
         row = {"seed": seed, "m": rp.plant.n_minus, "p": rp.plant.n_plus, "blocks": rp.blocks}
         try:
+            # (a non-finite gain raises inside the design: reported below as the exception)
             if kind == "feedback":
-                d = design_state_feedback(rp.plant, mu_c=rp.mu, n=n)
-                v = d.verification
-                finite = bool(np.all(np.isfinite(d.k_w.values)) and np.all(np.isfinite(d.k_x.values)))
+                v = design_state_feedback(rp.plant, mu_c=rp.mu, n=n).verification
             else:
-                o = design_observer(rp.plant, mu_o=rp.mu, n=n)
-                v = getattr(o, "verification", None) or verify_observer(rp.plant, mu_o=rp.mu, gains=o.gains)
-                finite = all(np.all(np.isfinite(np.asarray(getattr(g, "values", g), dtype=float)))
-                             for g in (o.gains.L_w, o.gains.L, o.gains.L_0, o.gains.L_1))
-            row.update(error=v.relative_error, passed=v.passed and finite, finite=finite,
-                       lead=v.rightmost[0], target=v.target[0], verify_s=v.seconds)
+                v = design_observer(rp.plant, mu_o=rp.mu, n=n).verification
+            row.update(error=v.relative_error, passed=v.passed, lead=v.rightmost[0], target=v.target[0],
+                       verify_s=v.seconds)
         except Exception as exc:  # noqa: BLE001 - a benchmark reports every failure and goes on
-            row.update(error=np.inf, passed=False, finite=False, lead=np.nan, target=np.nan, verify_s=np.nan,
+            row.update(error=np.inf, passed=False, lead=np.nan, target=np.nan, verify_s=np.nan,
                        exception=f"{type(exc).__name__}: {exc}")
             traceback.print_exc(file=sys.stderr)
         row["seconds"] = time.perf_counter() - started
@@ -72,8 +67,7 @@ def report(kind: str, rows: list[dict], n: int) -> None:
           f"(error {largest['error']:.1e}); {total:.0f} s in all, {total / len(rows):.1f} s per design, "
           f"check {np.nanmean([r['verify_s'] for r in rows]):.2f} s per design")
     for r in fails:
-        print(f"  FAILED: seed {r['seed']} {r['m']}x{r['p']} error {r['error']:.2e} finite {r['finite']} "
-              f"{r.get('exception', '')}")
+        print(f"  FAILED: seed {r['seed']} {r['m']}x{r['p']} error {r['error']:.2e} {r.get('exception', '')}")
 
 
 def main() -> int:

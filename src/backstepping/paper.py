@@ -49,11 +49,6 @@ class PaperResults:
     lines: list[str] = field(default_factory=list)
     verifications: dict[str, object] = field(default_factory=dict)  # SpectrumVerification per design
 
-    @property
-    def verified(self) -> bool:
-        """Every design passed its spectrum check (``design/verification.py``)."""
-        return all(v.passed for v in self.verifications.values())  # type: ignore[attr-defined]
-
 
 def closed_loop_norm(plant: Plant, result: object) -> tuple[np.ndarray, np.ndarray]:
     """The norm ||x_cl|| of Theorem 3 of a compensator run and the estimate's part of it.

@@ -686,7 +686,7 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200, verify: bool = T
     from ..kernels.cascade import solve_observer_cascade_kernel
     from ..simulate.feedback import GainFunction
     from ..simulate.observer import ObserverGains
-    from .state_feedback import _one_sided_limit, _positional
+    from .state_feedback import _one_sided_limit, _positional, require_finite_gain
 
     kernels = observer_kernels(plant, mu_o=mu_o, n=n)
     couplings = observer_couplings(kernels)
@@ -835,11 +835,8 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200, verify: bool = T
     terms = np.einsum("s,sij,sjk->sik", wq, np.nan_to_num(K.K_bar(zq_all, sq)), Lt(sq))
     owner = np.concatenate([np.full(r[0].size, q) for q, r in enumerate(rules)])
     np.subtract.at(Lb, owner, terms)
-    for name, values, where in (("L_w", Lw, z), ("L", Lb, absc)):
-        if not np.all(np.isfinite(values)):  # never hand out a NaN gain
-            bad = np.argwhere(~np.isfinite(values))[0]
-            raise FloatingPointError(f"the gain {name} is not finite at z = {where[bad[0]]:.12g} (entry {bad[1] + 1}, "
-                                     f"{bad[2] + 1}): an internal quadrature error, please report the plant")
+    require_finite_gain("L_w", Lw, z, arg="z")
+    require_finite_gain("L", Lb, absc, arg="z")
     L_sing = np.zeros((ntot, m))
     L_sing[:m] = cL
     L_points = []

@@ -343,6 +343,14 @@ def _positional(fs):  # type: ignore[no-untyped-def]
     return [lambda s, f=f: f(z=np.asarray(s, dtype=float)) for f in fs]
 
 
+def require_finite_gain(name: str, values: np.ndarray, abscissa: np.ndarray, *, arg: str) -> None:
+    """Never hand out a NaN gain: raise, naming the first non-finite entry (values: (len, r, c))."""
+    if not np.all(np.isfinite(values)):
+        bad = np.argwhere(~np.isfinite(values))[0]
+        raise FloatingPointError(f"the gain {name} is not finite at {arg} = {abscissa[bad[0]]:.12g} (entry "
+                                 f"{bad[1] + 1}, {bad[2] + 1}): an internal quadrature error, please report the plant")
+
+
 def _merge_close(b: np.ndarray, tol: float) -> np.ndarray:
     """Sorted points with each cluster closer than ``tol`` replaced by its last point."""
     return b[np.append(np.diff(b) > tol, True)] if b.size else b
@@ -668,12 +676,8 @@ def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64):  # ty
                 cc = np.zeros((m, n))
                 cc[i, j] = c
                 singular_points.append((float(bt.zeta_star[i, j]), cc))
-    for name, values in (("k_w", kw), ("k_x", kx)):
-        if not np.all(np.isfinite(values)):  # never hand out a NaN gain
-            bad = np.argwhere(~np.isfinite(values))[0]
-            where = (z if name == "k_w" else zeta)[bad[0]]
-            raise FloatingPointError(f"the gain {name} is not finite at zeta = {where:.12g} (entry {bad[1] + 1}, "
-                                     f"{bad[2] + 1}): an internal quadrature error, please report the plant")
+    require_finite_gain("k_w", kw, z, arg="zeta")
+    require_finite_gain("k_x", kx, zeta, arg="zeta")
     k_w = GainFunction(z, kw)
     k_x = GainFunction(zeta, kx, singular=sing1, singular_points=tuple(singular_points))
     return k_w, k_x
