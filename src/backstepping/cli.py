@@ -414,8 +414,14 @@ def _gains_from_file(args: argparse.Namespace, plant: Plant, *, feedback: bool, 
         )
     g = _Gains(attrs={})
     m, n = plant.n_minus, plant.n
+    if (feedback or observer) and not d.gains:
+        sys.stderr.write(
+            f"{PROG}: warning: {args.design} is a design file of the older layout (its gains on the common grid "
+            "only): the gains are rebuilt from the grid samples and lose their jumps (O(h)); design it again "
+            "for the exact gains\n"
+        )
     if feedback:
-        from .design.export import gains_from_design
+        from .design.export import feedback_gains_from_file
 
         for name in ("k_w", "k_x"):
             if name not in d.variables:
@@ -423,9 +429,15 @@ def _gains_from_file(args: argparse.Namespace, plant: Plant, *, feedback: bool, 
         if d["k_x"].shape[:2] != (m, n):
             raise UsageError("--design", f"{args.design}: k_x is {d['k_x'].shape[0]} x {d['k_x'].shape[1]}, "
                              f"the plant needs n_- x n = {m} x {n} (a design of another plant)")
-        sing = d["k_x_singular"] if "k_x_singular" in d.variables else None
-        pts = d["k_x_singular_points"] if "k_x_singular_points" in d.variables else None
-        g.k_w, g.k_x = gains_from_design(d.z, d["k_w"], d["k_x"], sing, pts)
+        try:
+            g.k_w, g.k_x = feedback_gains_from_file(d)
+        except KeyError as exc:
+            raise UsageError("--design", f"{args.design}: the exact gain {exc.args[0]} is missing") from None
+        except ValueError as exc:
+            raise UsageError("--design", f"{args.design}: {exc}") from None
+        if g.k_x.values.shape[1:] != (m, n) or g.k_w.values.shape[1:] != (m, m):
+            raise UsageError("--design", f"{args.design}: its exact gains k_w, k_x do not fit the plant "
+                             f"(n_- = {m}, n = {n})")
         g.attrs.update(mu_c=_attr(d.attrs, "mu_c"), alpha_c=_attr(d.attrs, "alpha_c"))
     if observer:
         from .design.export import OBSERVER_GAIN_VARIABLES, observer_gains_from_file
@@ -438,8 +450,13 @@ def _gains_from_file(args: argparse.Namespace, plant: Plant, *, feedback: bool, 
                              f"the plant needs n x n_- = {n} x {m} (a design of another plant)")
         try:
             g.observer = observer_gains_from_file(d)
+        except KeyError as exc:
+            raise UsageError("--design", f"{args.design}: the exact gain {exc.args[0]} is missing") from None
         except ValueError as exc:
             raise UsageError("--design", f"{args.design}: {exc}") from None
+        if g.observer.L.values.shape[1:] != (n, m) or g.observer.L_w.values.shape[1:] != (m, m):
+            raise UsageError("--design", f"{args.design}: its exact gains L_w, L do not fit the plant "
+                             f"(n_- = {m}, n = {n})")
         g.attrs.update(mu_o=_attr(d.attrs, "mu_o"), alpha_o=_attr(d.attrs, "alpha_o"))
     return g
 
@@ -607,6 +624,7 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
     from .results import plant_text, write_design
 
     variables: dict[str, Any] = {}
+    gains: dict[str, Any] = {}  # the exact gains (design layout 2)
     attrs: dict[str, Any] = {"mode": "design"}
     grid: np.ndarray | None = None
     facts_design: dict[str, Any] = {"mu_c": None, "alpha_c": None, "mu_o": None, "alpha_o": None}
@@ -614,13 +632,14 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
     verifications: dict[str, Any] = {"controller": None, "observer": None}
     with _Progress("design", fractions=False) as progress:
         if args.mu_c is not None:
-            from .design.export import state_feedback_variables
+            from .design.export import state_feedback_gains, state_feedback_variables
             from .design.state_feedback import design_state_feedback
 
             progress.stage("state feedback: (app:k1), (Ke:fs), (app:k2), gains")
             design = design_state_feedback(plant, mu_c=args.mu_c, n=args.n, inverse_hyperbolic=True)
             kernels = design.kernels
             variables.update(state_feedback_variables(design))
+            gains.update(state_feedback_gains(design))
             grid = kernels.grid
             facts_design.update(mu_c=float(kernels.mu_c), alpha_c=float(kernels.alpha_c))
             verifications["controller"] = design.verification
@@ -629,12 +648,13 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
                 f"(mu_max = {kernels.mu_max:.4f})"
             )
         if args.mu_o is not None:
-            from .design.export import observer_variables
+            from .design.export import observer_gains, observer_variables
             from .design.observer import design_observer
 
             progress.stage("observer: (app:k1o), (Ke:fso), (app:k2o), gains")
             obs = design_observer(plant, mu_o=args.mu_o, n=args.n)
             variables.update(observer_variables(obs))
+            gains.update(observer_gains(obs.gains))  # type: ignore[arg-type]
             z = np.asarray(obs.kernels.grid, dtype=float)
             if grid is not None and not np.array_equal(z, grid):  # pragma: no cover - both are linspace(0, 1, n + 1)
                 raise RuntimeError("the state feedback and the observer were designed on different grids")
@@ -651,7 +671,7 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
         attrs.update({k: v for k, v in facts_design.items() if v is not None})
         attrs["plant"] = plant_text(plant)
         assert grid is not None
-        write_design(target, z=grid, variables=variables, attrs=attrs)
+        write_design(target, z=grid, variables=variables, attrs=attrs, gains=gains)
     facts.update(facts_design)
     facts["verification"] = {k: (v.as_json() if v is not None else None) for k, v in verifications.items()}
     if args.json:

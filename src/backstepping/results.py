@@ -22,6 +22,12 @@ of one argument that jumps carries the variable attribute ``breakpoints`` (the p
 jumps; an extension of the contract, for example the observer gain L), so that a reader can
 rebuild the jumps instead of interpolating across them.
 
+The design file of layout 2 (attribute ``design_layout = 2``, ``docs/design-file.md``) also holds
+every gain exactly (:class:`DesignGain`): its own abscissae (both sides of every jump, the graded
+points), the values of its bounded part there (linear in between) and its singular terms
+c (+-(s - b))^{-1/2}; the attribute ``exact_gains`` names them.  Reading such a file gives back
+the gains the design computed, bit for bit.
+
 Both files are written atomically (:func:`backstepping.io.atomic_write`): they appear whole or
 not at all.
 """
@@ -50,12 +56,15 @@ __all__ = [
     "write_results",
     "read_results",
     "DesignVariable",
+    "DesignGain",
+    "DESIGN_LAYOUT",
     "Design",
     "design_dataset",
     "write_design",
     "read_design",
     "plant_text",
     "write_atomically",
+    "write_mat",
 ]
 
 #: The NetCDF engine of every file of the package.
@@ -283,6 +292,11 @@ def read_results(path: str | Path) -> Results:
 
 # ---------------------------------------------------------------------------- the design file
 
+#: The layout of the design files this version writes: 2 = the gains also stored exactly
+#: (:class:`DesignGain`); a file without the attribute ``design_layout`` is of layout 1 (gains on the
+#: common grid only).
+DESIGN_LAYOUT: Final[int] = 2
+
 Depends = Literal["", "z", "zeta", "z,zeta"]
 Domain = Literal["square", "lower", "upper"]
 
@@ -327,16 +341,101 @@ class DesignVariable:
             raise ValueError(f"breakpoints must be increasing and inside (0, 1), are {bps}")
 
 
+#: The file variables of an exact gain ``G``: ``G_abscissa`` (its own dimension and coordinate),
+#: ``G_values`` (``G_row``, ``G_col``, ``G_abscissa``), ``G_term_at`` and ``G_term_side`` (``G_term``),
+#: ``G_term_coefficient`` (``G_row``, ``G_col``, ``G_term``).
+_GAIN_PARTS: tuple[str, ...] = ("values", "term_at", "term_side", "term_coefficient")
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class DesignGain:
+    """A gain stored exactly: G(s) = the linear interpolant of ``values`` on ``abscissa`` plus
+    sum_k ``term_coefficient[:, :, k]`` |s - b_k|^{-1/2} for side_k (s - b_k) > 0 (b_k = ``term_at[k]``).
+
+    ``abscissa``: (K,), strictly increasing in [0, 1], K >= 2; a jump at b is the pair b and the next
+    float above b (the value from below, then the value from above).  ``values``: (rows, cols, K),
+    the bounded part at the abscissae (finite).  ``term_at``: (T,) in [0, 1]; ``term_side``: (T,),
+    -1 (the term lives below b: (b - s)^{-1/2} for s < b, for example k_x at zeta = 1) or +1 (above
+    b: (s - b)^{-1/2} for s > b, for example L at z = 0); ``term_coefficient``: (rows, cols, T).
+    At s = b_k itself the term counts as 0 (the value there is the bounded part's).
+    """
+
+    abscissa: np.ndarray
+    values: np.ndarray
+    term_at: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    term_side: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
+    term_coefficient: np.ndarray | None = None
+    long_name: str = ""
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.abscissa, dtype=float)
+        v = np.asarray(self.values, dtype=float)
+        at = np.asarray(self.term_at, dtype=float).reshape(-1)
+        side = np.asarray(self.term_side).reshape(-1)
+        if a.ndim != 1 or a.size < 2:
+            raise ValueError(f"gain abscissa must be one-dimensional with at least 2 points, has shape {a.shape}")
+        if not (np.all(np.isfinite(a)) and a[0] >= 0.0 and a[-1] <= 1.0 and np.all(np.diff(a) > 0.0)):
+            raise ValueError("gain abscissa must be strictly increasing inside [0, 1]")
+        if v.ndim != 3 or v.shape[2] != a.size:
+            raise ValueError(f"gain values must be (rows, cols, {a.size}), are {v.shape}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError("gain values must be finite")
+        coef = np.zeros(v.shape[:2] + (0,)) if self.term_coefficient is None else np.asarray(
+            self.term_coefficient, dtype=float)
+        if side.size != at.size or coef.shape != v.shape[:2] + (at.size,):
+            raise ValueError(f"gain terms: term_at {at.shape}, term_side {side.shape} and term_coefficient "
+                             f"{coef.shape} must agree ((T,), (T,), ({v.shape[0]}, {v.shape[1]}, T))")
+        if not (np.all(np.isfinite(at)) and np.all((at >= 0.0) & (at <= 1.0))):
+            raise ValueError("gain term_at must lie in [0, 1]")
+        if not np.all(np.isin(side, (-1, 1))):
+            raise ValueError("gain term_side must be -1 (below b) or +1 (above b)")
+        if not np.all(np.isfinite(coef)):
+            raise ValueError("gain term_coefficient must be finite")
+        object.__setattr__(self, "abscissa", a)
+        object.__setattr__(self, "values", v)
+        object.__setattr__(self, "term_at", at)
+        object.__setattr__(self, "term_side", side.astype(np.int8))
+        object.__setattr__(self, "term_coefficient", coef)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols) of the gain."""
+        return (int(self.values.shape[0]), int(self.values.shape[1]))
+
+    def __call__(self, s: np.ndarray | float) -> np.ndarray:
+        """G(s): shape ``s.shape + (rows, cols)``."""
+        s = np.asarray(s, dtype=float)
+        rows, cols = self.shape
+        flat = self.values.reshape(rows * cols, -1)
+        out = np.stack([np.interp(s, self.abscissa, flat[c]) for c in range(rows * cols)], axis=-1)
+        out = out.reshape(s.shape + (rows, cols))
+        assert self.term_coefficient is not None
+        for b, side, k in zip(self.term_at, self.term_side, range(self.term_at.size), strict=True):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                live = s < b if side < 0 else s > b
+                sing = np.where(live, np.abs(b - s) ** -0.5, 0.0)
+            out = out + self.term_coefficient[:, :, k] * sing[..., None, None]
+        return out
+
+
 @dataclass(frozen=True, kw_only=True)
 class Design:
-    """A design file read back: variables with their arrays (shape as :class:`DesignVariable`)."""
+    """A design file read back: variables with their arrays (shape as :class:`DesignVariable`) and,
+    in a file of layout 2, the exact gains (:class:`DesignGain`)."""
 
     z: np.ndarray
     variables: Mapping[str, DesignVariable]
     attrs: Mapping[str, AttrValue]
+    gains: Mapping[str, DesignGain] = field(default_factory=dict)
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.variables[name].values
+
+    @property
+    def layout(self) -> int:
+        """The file's ``design_layout`` (1 where the attribute is missing: gains on the grid only)."""
+        value = self.attrs.get("design_layout", 1)
+        return int(value)  # type: ignore[arg-type]
 
 
 def _check_grid(z: np.ndarray) -> np.ndarray:
@@ -348,13 +447,51 @@ def _check_grid(z: np.ndarray) -> np.ndarray:
     return z
 
 
+def _gain_data(
+    name: str, gain: DesignGain, coords: dict[str, tuple[str, np.ndarray]]
+) -> dict[str, xr.Variable]:
+    """The file variables of the exact gain ``name`` (see ``_GAIN_PARTS``); adds its coordinates."""
+    import xarray as xr
+
+    rows, cols = gain.shape
+    for axis, size in (("row", rows), ("col", cols)):
+        key = f"{name}_{axis}"
+        if key in coords and coords[key][1].size != size:
+            raise ValueError(f"design gain {name}: {size} {axis}s, the variable {name} has {coords[key][1].size}")
+        coords[key] = (key, np.arange(1, size + 1))
+    arg = f"{name}_abscissa"
+    term = f"{name}_term"
+    coords[arg] = (arg, gain.abscissa.copy())
+    what = gain.long_name or name
+    assert gain.term_coefficient is not None
+    return {
+        f"{name}_values": xr.Variable(
+            (f"{name}_row", f"{name}_col", arg), gain.values.copy(),
+            attrs={"long_name": f"{what}: bounded part at {arg} (linear in between)", "gain": name,
+                   "gain_long_name": gain.long_name}),
+        f"{name}_term_at": xr.Variable(
+            (term,), gain.term_at.copy(), attrs={"long_name": f"{what}: point b of each singular term", "gain": name}),
+        f"{name}_term_side": xr.Variable(
+            (term,), gain.term_side.astype(np.int32),
+            attrs={"long_name": f"{what}: -1 the term (b - s)^(-1/2) lives below b, +1 (s - b)^(-1/2) above b",
+                   "gain": name}),
+        f"{name}_term_coefficient": xr.Variable(
+            (f"{name}_row", f"{name}_col", term), gain.term_coefficient.copy(),
+            attrs={"long_name": f"{what}: coefficient c of each singular term c |s - b|^(-1/2)", "gain": name}),
+    }
+
+
 def design_dataset(
     *,
     z: np.ndarray,
     variables: Mapping[str, DesignVariable],
     attrs: Mapping[str, AttrValue | None],
+    gains: Mapping[str, DesignGain] | None = None,
 ) -> xr.Dataset:
-    """The design file's content as an :class:`xarray.Dataset` (not written)."""
+    """The design file's content as an :class:`xarray.Dataset` (not written).
+
+    With ``gains`` (the exact gains, :class:`DesignGain`) the file is of layout 2: attributes
+    ``design_layout = 2`` and ``exact_gains`` (their names, separated by spaces)."""
     import xarray as xr
 
     z = _check_grid(z)
@@ -382,6 +519,15 @@ def design_dataset(
         data[name] = xr.Variable((f"{name}_row", f"{name}_col", *var.args), values, attrs=var_attrs)
     clean: dict[str, AttrValue] = {k: v for k, v in attrs.items() if v is not None}
     clean.setdefault("version", _version())
+    if gains:
+        for name, gain in gains.items():
+            parts = _gain_data(name, gain, coords)
+            clash = sorted(set(parts) & set(data))
+            if clash:
+                raise ValueError(f"design gain {name}: the variables {', '.join(clash)} exist already")
+            data.update(parts)
+        clean["design_layout"] = DESIGN_LAYOUT
+        clean["exact_gains"] = " ".join(gains)
     return xr.Dataset(data_vars=data, coords=coords, attrs=clean)
 
 
@@ -391,14 +537,16 @@ def write_design(
     z: np.ndarray,
     variables: Mapping[str, DesignVariable],
     attrs: Mapping[str, AttrValue | None],
+    gains: Mapping[str, DesignGain] | None = None,
 ) -> None:
     """Write the design file of ``cli-and-results.md`` to ``path`` atomically.
 
     ``z`` is the common uniform grid of [0, 1] (``zeta`` is the same grid); ``attrs`` are the
     file's attributes (``mu_c``, ``mu_o``, ``alpha_c``, ``alpha_o``, ``plant``; entries that are
-    ``None`` are left out; ``version`` is added where missing).
+    ``None`` are left out; ``version`` is added where missing); ``gains`` the exact gains (layout 2,
+    ``docs/design-file.md``).
     """
-    ds = design_dataset(z=z, variables=variables, attrs=attrs)
+    ds = design_dataset(z=z, variables=variables, attrs=attrs, gains=gains)
     write_atomically(path, lambda tmp: ds.to_netcdf(tmp, engine=ENGINE))
 
 
@@ -408,8 +556,32 @@ def read_design(path: str | Path) -> Design:
 
     with xr.open_dataset(Path(path), engine=ENGINE) as ds:
         ds.load()
+        gain_names = str(ds.attrs.get("exact_gains", "")).split()
+        layout = int(ds.attrs.get("design_layout", 1))
+        if layout > DESIGN_LAYOUT:
+            raise ValueError(f"design file layout {layout} is newer than this version reads ({DESIGN_LAYOUT}); "
+                             "update backstepping")
+        gains: dict[str, DesignGain] = {}
+        parts: set[str] = set()
+        for g in gain_names:
+            names = [f"{g}_{part}" for part in _GAIN_PARTS]
+            missing = [v for v in names + [f"{g}_abscissa"] if v not in ds.variables]
+            if missing:
+                raise ValueError(f"the exact gain {g} lacks the variable{'s' if len(missing) > 1 else ''} "
+                                 f"{', '.join(missing)}")
+            gains[g] = DesignGain(
+                abscissa=ds[f"{g}_abscissa"].values,
+                values=ds[f"{g}_values"].transpose(f"{g}_row", f"{g}_col", f"{g}_abscissa").values,
+                term_at=ds[f"{g}_term_at"].values,
+                term_side=ds[f"{g}_term_side"].values,
+                term_coefficient=ds[f"{g}_term_coefficient"].transpose(f"{g}_row", f"{g}_col", f"{g}_term").values,
+                long_name=str(ds[f"{g}_values"].attrs.get("gain_long_name", "")),
+            )
+            parts.update(names)
         variables: dict[str, DesignVariable] = {}
         for name, da in ds.data_vars.items():
+            if name in parts:
+                continue
             args = tuple(d for d in da.dims if d in ("z", "zeta"))
             bps = da.attrs.get("breakpoints")
             variables[str(name)] = DesignVariable(
@@ -419,4 +591,15 @@ def read_design(path: str | Path) -> Design:
                 long_name=str(da.attrs.get("long_name", "")),
                 breakpoints=() if bps is None else tuple(np.atleast_1d(np.asarray(bps, dtype=float)).tolist()),
             )
-        return Design(z=ds["z"].values, variables=variables, attrs=dict(ds.attrs))
+        return Design(z=ds["z"].values, variables=variables, attrs=dict(ds.attrs), gains=gains)
+
+
+def write_mat(path: str | Path, contents: Mapping[str, object]) -> None:
+    """Write a MATLAB file (``scipy.io.savemat``, format 5) of ``contents`` to ``path`` atomically."""
+    import scipy.io
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            scipy.io.savemat(fh, dict(contents), oned_as="column", do_compression=True)
+
+    write_atomically(path, write)

@@ -6,6 +6,15 @@ Observer (Section IV): P_bar, K_bar, N_bar, Q_bar, F0_bar, A0_bar, L_w, L (+ L_s
 the constant matrices L_0, L_1.  Every function is sampled on the design's uniform grid of [0, 1]
 (``z`` and ``zeta``), rows and columns numbered from 1 as in the paper, NaN outside the kernel's
 domain and at a singular point.
+
+The gains k_w, k_x, L_w, L are also stored exactly (design layout 2, ``docs/design-file.md``):
+:func:`state_feedback_gains` and :func:`observer_gains` turn the design's gains into
+:class:`~backstepping.results.DesignGain` (their own abscissae, values and singular terms), and
+:func:`feedback_gains_from_file`, :func:`observer_gains_from_file` give back the very
+:class:`~backstepping.simulate.feedback.GainFunction` objects the design computed.  A file of
+layout 1 (gains on the grid only) is read approximately (:func:`gains_from_design`,
+:func:`observer_gains_from_design`).  :func:`mat_contents` is the MATLAB file of
+``design --format mat`` and ``export``.
 """
 
 from __future__ import annotations
@@ -14,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..results import DesignVariable
+from ..results import DESIGN_LAYOUT, DesignGain, DesignVariable
 from ..simulate.feedback import GainFunction
 from .state_feedback import ControllerKernels, design_variables
 
@@ -22,6 +31,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..results import Design
     from ..simulate.observer import ObserverGains
     from .observer import ObserverDesign
+    from .state_feedback import StateFeedbackDesign
 
 __all__ = [
     "state_feedback_variables",
@@ -32,7 +42,18 @@ __all__ = [
     "piecewise_sqrt_gain",
     "gain_jumps",
     "OBSERVER_GAIN_VARIABLES",
+    "EXACT_GAINS",
+    "design_gain",
+    "state_feedback_gains",
+    "observer_gains",
+    "gain_function",
+    "feedback_gains_from_file",
+    "observer_gains_from_stored",
+    "mat_contents",
 ]
+
+#: The gains a design file of layout 2 stores exactly (L_0, L_1 are constant matrices: exact as they are).
+EXACT_GAINS: tuple[str, ...] = ("k_w", "k_x", "L_w", "L")
 
 #: The design-file variables the observer (obs) needs (``simulate --design`` reads them back).
 OBSERVER_GAIN_VARIABLES: tuple[str, ...] = ("L_w", "L", "L_0", "L_1")
@@ -316,14 +337,178 @@ def observer_gains_from_design(
 
 
 def observer_gains_from_file(design: Design) -> ObserverGains:
-    """:func:`observer_gains_from_design` on a design file read by :func:`backstepping.results.read_design`;
-    raises KeyError naming the first observer variable it lacks."""
+    """The observer gains of a design file read by :func:`backstepping.results.read_design`: exact
+    from a file of layout 2 (:func:`observer_gains_from_stored`), rebuilt from the grid samples
+    (:func:`observer_gains_from_design`) from a file of layout 1; raises KeyError naming the first
+    observer variable it lacks."""
     for name in OBSERVER_GAIN_VARIABLES:
         if name not in design.variables:
             raise KeyError(name)
+    if "L_w" in design.gains or "L" in design.gains:
+        for name in ("L_w", "L"):
+            if name not in design.gains:
+                raise KeyError(name)
+        return observer_gains_from_stored(L_w=design.gains["L_w"], L=design.gains["L"],
+                                          L_0=design["L_0"], L_1=design["L_1"])
     sing = design["L_singular"] if "L_singular" in design.variables else None
     return observer_gains_from_design(
         design.z, L_w=design["L_w"], L=design["L"], L_singular=sing, L_0=design["L_0"], L_1=design["L_1"],
         L_breakpoints=design.variables["L"].breakpoints,
         L_singular_points=design["L_singular_points"] if "L_singular_points" in design.variables else None,
     )
+
+
+# ------------------------------------------------------------------------ the exact gains (layout 2)
+def design_gain(
+    gain: GainFunction, *, above: tuple[tuple[float, np.ndarray], ...] = (), long_name: str = ""
+) -> DesignGain:
+    """``gain`` as stored exactly: its abscissae and values, its singular terms (the end term at
+    zeta = 1 first, then its ``singular_points``, each living below its point, side -1, in the order
+    :meth:`GainFunction.terms` adds them) and the terms ``above`` (b, c): c (s - b)^{-1/2} for s > b
+    (side +1; the observer gain L's z^{-1/2} at z = 0 and its interior points)."""
+    values = np.moveaxis(np.asarray(gain.values, dtype=float), 0, -1)
+    rows, cols = values.shape[:2]
+    terms = [(float(b), -1, np.asarray(c, dtype=float)) for b, c in gain.terms()]
+    terms += [(float(b), 1, np.asarray(c, dtype=float)) for b, c in above if np.any(c)]
+    coef = np.stack([c for _, _, c in terms], axis=-1) if terms else np.zeros((rows, cols, 0))
+    return DesignGain(
+        abscissa=np.asarray(gain.zeta, dtype=float), values=values,
+        term_at=np.array([b for b, _, _ in terms], dtype=float),
+        term_side=np.array([side for _, side, _ in terms], dtype=np.int8),
+        term_coefficient=coef, long_name=long_name,
+    )
+
+
+def state_feedback_gains(design: StateFeedbackDesign) -> dict[str, DesignGain]:
+    """k_w and k_x of the state feedback, stored exactly (``docs/design-file.md``)."""
+    return {
+        "k_w": design_gain(design.k_w, long_name="gain k_w(zeta) of (sff1), (sfb2)"),  # type: ignore[arg-type]
+        "k_x": design_gain(design.k_x, long_name="gain k_x(zeta) of (sff1), (sfb2)"),  # type: ignore[arg-type]
+    }
+
+
+def observer_gains(gains: ObserverGains) -> dict[str, DesignGain]:
+    """L_w and L of the observer (:class:`~backstepping.simulate.observer.ObserverGains`), stored
+    exactly: L with its z^{-1/2} term at z = 0 (``L_singular``) and its interior terms
+    (``L_singular_points``), both living above their points."""
+    above: list[tuple[float, np.ndarray]] = []
+    if gains.L_singular is not None:
+        above.append((0.0, np.asarray(gains.L_singular, dtype=float)))
+    above += [(float(b), np.asarray(c, dtype=float)) for b, c in gains.L_singular_points]
+    return {
+        "L_w": design_gain(gains.L_w, long_name="observer gain L_w(z) of (obsgain1b)"),
+        "L": design_gain(gains.L, above=tuple(above), long_name="observer gain L(z) of (obsgain1a)"),
+    }
+
+
+def _below_terms(name: str, gain: DesignGain) -> tuple[np.ndarray | None, tuple[tuple[float, np.ndarray], ...]]:
+    """The side -1 terms of ``gain`` as a GainFunction's (singular at 1, singular_points)."""
+    assert gain.term_coefficient is not None
+    singular: np.ndarray | None = None
+    points: list[tuple[float, np.ndarray]] = []
+    for k, (b, side) in enumerate(zip(gain.term_at, gain.term_side, strict=True)):
+        if side > 0:
+            continue
+        c = gain.term_coefficient[:, :, k].copy()
+        if b == 1.0 and singular is None and not points:
+            singular = c
+        elif b < 1.0:
+            points.append((float(b), c))
+        else:
+            raise ValueError(f"the design file's gain {name} has more than one term at 1, or it comes late")
+    return singular, tuple(points)
+
+
+def gain_function(name: str, gain: DesignGain) -> GainFunction:
+    """The :class:`GainFunction` of a stored gain whose singular terms all live below their points
+    (k_w, k_x, L_w); raises ValueError naming the gain otherwise."""
+    if np.any(gain.term_side > 0):
+        raise ValueError(f"the design file's gain {name} has terms above a point, which {name} cannot have")
+    singular, points = _below_terms(name, gain)
+    return GainFunction(np.asarray(gain.abscissa), np.moveaxis(gain.values, -1, 0).copy(),
+                        singular=singular, singular_points=points)
+
+
+def feedback_gains_from_file(design: Design) -> tuple[GainFunction, GainFunction]:
+    """k_w, k_x from a design file: exact from a file of layout 2, rebuilt from the grid samples
+    (:func:`gains_from_design`; the jumps of k_x smeared) from a file of layout 1.  Raises KeyError
+    naming the first variable it lacks, ValueError for a malformed one."""
+    if "k_w" in design.gains or "k_x" in design.gains:
+        for name in ("k_w", "k_x"):
+            if name not in design.gains:
+                raise KeyError(name)
+        return gain_function("k_w", design.gains["k_w"]), gain_function("k_x", design.gains["k_x"])
+    for name in ("k_w", "k_x"):
+        if name not in design.variables:
+            raise KeyError(name)
+    sing = design["k_x_singular"] if "k_x_singular" in design.variables else None
+    pts = design["k_x_singular_points"] if "k_x_singular_points" in design.variables else None
+    return gains_from_design(design.z, design["k_w"], design["k_x"], sing, pts)
+
+
+def observer_gains_from_stored(*, L_w: DesignGain, L: DesignGain, L_0: np.ndarray, L_1: np.ndarray) -> ObserverGains:
+    """The observer gains from their exact records: the terms of L above z = 0 are ``L_singular``,
+    those above interior points ``L_singular_points`` (as the design holds them)."""
+    from ..simulate.observer import ObserverGains
+
+    assert L.term_coefficient is not None
+    below = L.term_side < 0
+    bounded = DesignGain(abscissa=L.abscissa, values=L.values, term_at=L.term_at[below],
+                         term_side=L.term_side[below], term_coefficient=L.term_coefficient[:, :, below])
+    L_singular: np.ndarray | None = None
+    points: list[tuple[float, np.ndarray]] = []
+    for k in np.flatnonzero(~below):
+        b, c = float(L.term_at[k]), L.term_coefficient[:, :, k].copy()
+        if b == 0.0 and L_singular is None and not points:
+            L_singular = c
+        elif b > 0.0:
+            points.append((b, c))
+        else:
+            raise ValueError("the design file's gain L has more than one term at z = 0, or it comes late")
+    for name, a, shape in (("L_0", L_0, L_w.shape), ("L_1", L_1, L_w.shape)):
+        a = np.asarray(a, dtype=float)
+        if a.shape != shape or not np.all(np.isfinite(a)):
+            raise ValueError(f"the design file's observer gain {name} must be a finite {shape[0]} x {shape[1]} matrix")
+    return ObserverGains(
+        L_w=gain_function("L_w", L_w), L_0=np.asarray(L_0, dtype=float), L_1=np.asarray(L_1, dtype=float),
+        L=gain_function("L", bounded), L_singular=L_singular, L_singular_points=tuple(points),
+    )
+
+
+# ------------------------------------------------------------------------------------ MATLAB
+def mat_contents(design: Design) -> dict[str, Any]:
+    """The MATLAB file of ``design --format mat`` / ``export`` (``docs/design-file.md``): for every
+    exact gain G of ``design`` ``G_abscissa`` (K x 1), ``G_values`` (K x rows x cols: the abscissa
+    first, for ``interp1``), ``G_term_at``, ``G_term_side`` (T x 1), ``G_term_coefficient``
+    (T x rows x cols); the constants ``L_0``, ``L_1`` where designed; ``mu_c``, ``alpha_c``,
+    ``mu_o``, ``alpha_o`` where designed; ``n_minus``, ``n_plus``; ``plant`` (the plant file's
+    text), ``version`` and ``design_layout``.  Raises ValueError for a design without exact gains
+    (layout 1)."""
+    if not design.gains:
+        raise ValueError("it has no exact gains (a design file of layout 1, gains on the common grid only: "
+                         "design it again with this version)")
+    out: dict[str, Any] = {"design_layout": np.array([[DESIGN_LAYOUT]], dtype=float)}
+    m = n = None
+    for name, g in design.gains.items():
+        assert g.term_coefficient is not None
+        out[f"{name}_abscissa"] = g.abscissa.reshape(-1, 1)
+        out[f"{name}_values"] = np.ascontiguousarray(np.moveaxis(g.values, -1, 0))
+        out[f"{name}_term_at"] = g.term_at.reshape(-1, 1)
+        out[f"{name}_term_side"] = g.term_side.astype(float).reshape(-1, 1)
+        out[f"{name}_term_coefficient"] = np.ascontiguousarray(np.moveaxis(g.term_coefficient, -1, 0))
+        if name == "k_x":
+            m, n = g.shape
+        elif name == "L":
+            n, m = g.shape
+    for name in ("L_0", "L_1"):
+        if "L" in design.gains and name in design.variables:
+            out[name] = np.asarray(design[name], dtype=float)
+    for key in ("mu_c", "alpha_c", "mu_o", "alpha_o"):
+        if key in design.attrs:
+            out[key] = np.array([[float(design.attrs[key])]])  # type: ignore[arg-type]
+    if m is not None and n is not None:
+        out["n_minus"] = np.array([[float(m)]])
+        out["n_plus"] = np.array([[float(n - m)]])
+    out["plant"] = str(design.attrs.get("plant", ""))
+    out["version"] = str(design.attrs.get("version", ""))
+    return out
