@@ -185,7 +185,15 @@ def check_facts(plant: Plant, *, progress: _Progress | None = None) -> dict[str,
         "strict_feedback_failures": sf_fail,
         "strict_feedforward_failures": ff_fail,
         "compensator_form_failures": cf_fail,
+        **_delay_robustness_facts(plant, spectrum),
     }
+
+
+def _delay_robustness_facts(plant: Plant, spectrum: Any) -> dict[str, Any]:
+    """What the plant admits in delay robustness (issue 13, ``docs/robustness.md``)."""
+    from .robustness import delay_robustness
+
+    return delay_robustness(plant, high_frequency=spectrum.high_frequency).as_json()
 
 
 def _yes_no(holds: bool, failures: Sequence[str]) -> str:
@@ -213,6 +221,7 @@ def _human_check(path: str, facts: dict[str, Any]) -> str:
             lines.append(f"    {facts['open_loop_reason']}")
     else:
         lines.append(f"  open loop (u = 0): not bounded to the right: {facts['open_loop_reason']}")
+    lines.append(f"  delay robustness: {facts['delay_robustness']}")
     return "\n".join(lines)
 
 
@@ -351,7 +360,9 @@ def _write_run(
     ``alpha_o`` that apply to the run (None or missing: left out)."""
     from .results import ENGINE, results_dataset, write_atomically
 
-    dataset = results_dataset(result, plant=plant, **(attrs or {}))
+    extra = {k: v for k, v in (attrs or {}).items() if k not in ("mu_c", "mu_o", "alpha_c", "alpha_o")}
+    dataset = results_dataset(result, plant=plant, **{k: v for k, v in (attrs or {}).items() if k not in extra})
+    dataset.attrs.update({k: v for k, v in extra.items() if v is not None})  # e.g. simulate --delay
     figure: bytes | None = None
     if plot is not None:
         from .plotting import render_simulation
@@ -537,6 +548,9 @@ def _simulate(args: argparse.Namespace, out: TextIO) -> int:
         raise UsageError("--mode", f"unknown mode {args.mode!r}")
     _validate_simulate_options(args)
     _refuse_options_of_other_modes(args)
+    from .cli_robustness import validate_delay_options
+
+    validate_delay_options(args)
     plant = load_plant(args.plant)
     _require_form(args.mode, plant, path=str(args.plant))
     u = parse_inputs(args.input, n_minus=plant.n_minus, t_end=args.t_end)
@@ -546,7 +560,11 @@ def _simulate(args: argparse.Namespace, out: TextIO) -> int:
     started = time.perf_counter()
     with _Progress(f"simulate ({args.mode})") as progress:
         g = _mode_gains(args, plant, progress)
-        if args.mode == "state-feedback":
+        if args.delay is not None or args.keep_reflection is not None:
+            from .cli_robustness import simulate_perturbed
+
+            result = simulate_perturbed(args, plant, g, u, options, progress)
+        elif args.mode == "state-feedback":
             result = sim.simulate_state_feedback(
                 plant, k_w=g.k_w, k_x=g.k_x, t_end=args.t_end, options=options, progress=progress
             )
@@ -678,6 +696,8 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
         out.write(json.dumps(facts, allow_nan=False) + "\n")
     else:
         out.write(f"designed {args.plant}: " + "; ".join(summary) + f"; wrote {args.out}\n")
+        if args.mu_c is not None:
+            out.write(f"delay robustness: {facts['delay_robustness']}\n")
         for v in verifications.values():
             if v is not None:
                 out.write(v.summary() + "\n")
@@ -745,6 +765,9 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--n-x", type=int, metavar="N", help="cells of the hyperbolic grid")
     simulate.add_argument("--dt", type=float, metavar="DT", help="time step")
     simulate.add_argument("--n-out", type=int, metavar="N", help="number of stored time points")
+    from .cli_robustness import add_delay_arguments, add_robustness_parser
+
+    add_delay_arguments(simulate)
     simulate.add_argument(
         "--design",
         metavar="DESIGN.nc",
@@ -785,6 +808,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     paper.add_argument("--out", default="paper-results", metavar="DIR", help="output folder (default paper-results/)")
     paper.set_defaults(handler=_paper)
+    add_robustness_parser(sub)
     return parser
 
 

@@ -67,6 +67,16 @@ def closed_loop_norm(plant: Plant, result: object) -> tuple[np.ndarray, np.ndarr
     return np.sqrt(hat**2 + error**2), hat
 
 
+def delay_margin_line(plant: Plant) -> str:
+    """The report's line on the delay margin of the design (``docs/robustness.md``)."""
+    from .robustness import delay_robustness
+
+    rob = delay_robustness(plant)
+    if rob.possible:
+        return f"delay robustness: {rob.reason}"
+    return f"delay margin: 0 (the loop with u(t - delta) is unstable for every delta > 0): {rob.reason}"
+
+
 def _example_1(res: PaperResults, *, say: Callable[[str], None], n: int, n_w: int, n_x: int, t_end: float) -> None:
     """Example 1: the state feedback of Theorem 1 (mu_c = 3) and Fig. 4's counterpart."""
     from .design.state_feedback import design_state_feedback
@@ -104,6 +114,7 @@ def _example_1(res: PaperResults, *, say: Callable[[str], None], n: int, n_w: in
         f"- fitted decay rate of the norm on t in [1, {t_end:g}]: {fitted:.4f} (predicted {alpha_c:.4f})",
         f"- {design.verification.summary()}",
         "- figures: `fig4-states.png` (w_1, w_2, x_1..x_4 over (z, t)), `fig4-norm.png` (norm against the predicted rate)",
+        f"- {delay_margin_line(plant)}",
         "",
     ]
 
@@ -185,6 +196,7 @@ def _example_2(res: PaperResults, *, say: Callable[[str], None], n: int, n_w: in
         f"diag(L_singular) = {sing} at z = 0",
         f"- state feedback: {sf.verification.summary()}",
         f"- observer: {ob.verification.summary()}",
+        f"- {delay_margin_line(plant)}",
         f"- compensator simulation (Section V): the plant from example 1's initial state, the observer from zero; "
         f"n_w = {n_w}, n_x = {n_x}, t in [0, {t_end:g}] ({t_sim:.2f} s); transport time D = {D:.4f}",
         f"- observer error (left panel): {error[0]:.4f} at t = 0, {error[-1]:.3e} at t = {t_end:g}; "
