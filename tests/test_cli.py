@@ -531,18 +531,18 @@ def test_importing_the_package_imports_neither_matplotlib_nor_xarray() -> None:
 # --------------------------------------------------------------------------------- progress
 def test_progress_appears_only_after_the_delay() -> None:
     quick = StringIO()
-    with _Progress("quick", stream=quick, delay=1.0) as p:
+    with _Progress("quick", stream=quick, delay=1.0, style="bar") as p:
         p(0.5)
         p(1.0)
     assert quick.getvalue() == ""
     slow = StringIO()
-    with _Progress("slow", stream=slow, delay=0.05) as p:
+    with _Progress("slow", stream=slow, delay=0.05, style="bar") as p:
         time.sleep(0.1)
         p(0.5)
         time.sleep(0.4)
     assert "slow" in slow.getvalue() and "50%" in slow.getvalue()
     staged = StringIO()
-    with _Progress("check", fractions=False, stream=staged, delay=0.05) as p:
+    with _Progress("check", fractions=False, stream=staged, delay=0.05, style="bar") as p:
         p.stage("open-loop spectrum")
         time.sleep(0.5)  # no calls: the heartbeat shows it
     assert "check: open-loop spectrum" in staged.getvalue() and "%" not in staged.getvalue()
@@ -550,7 +550,7 @@ def test_progress_appears_only_after_the_delay() -> None:
 
 def test_progress_clamps_fractions() -> None:
     stream = StringIO()
-    with _Progress("x", stream=stream, delay=0.0) as p:
+    with _Progress("x", stream=stream, delay=0.0, style="bar") as p:
         p(-1.0)
         p(float("nan"))
         p(2.0)

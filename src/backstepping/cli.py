@@ -26,6 +26,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -76,29 +77,62 @@ class _ArgumentParser(argparse.ArgumentParser):
 
 
 # ------------------------------------------------------------------------------- progress
-class _Progress:
-    """A tqdm bar on stderr that appears only once the work has lasted a second.
+#: ``--quiet`` of the command running (set by :func:`main`): no progress output at all
+_QUIET: ContextVar[bool] = ContextVar("backstepping_quiet", default=False)
 
-    Call it with the fraction done in [0, 1] (the simulator's ``progress`` callback).  With
-    ``fractions=False`` it shows the running stage (:meth:`stage`) and the elapsed time only, for
-    work that cannot tell how far it is; a heartbeat thread keeps the display alive either way.
+
+class _Progress:
+    """Progress on stderr that appears only once the work has lasted ``delay`` seconds.
+
+    On a terminal a tqdm bar; elsewhere (a log, CI, a pipe) one line per stage, no carriage
+    returns; with ``--quiet`` nothing.  Call it with the fraction done in [0, 1] (the simulator's
+    ``progress`` callback; the bar shows it, the lines do not).  With ``fractions=False`` the bar
+    shows the running stage (:meth:`stage`) and the elapsed time only, for work that cannot tell
+    how far it is; a heartbeat thread keeps the display alive either way.  ``style``: ``"bar"``,
+    ``"lines"`` or ``"off"``; by default ``"off"`` under ``--quiet``, else ``"bar"`` where the
+    stream is a terminal and ``"lines"`` where it is not.
     """
 
     _TOTAL = 1000
 
     def __init__(
-        self, desc: str, *, fractions: bool = True, stream: TextIO | None = None, delay: float = 1.0
+        self, desc: str, *, fractions: bool = True, stream: TextIO | None = None, delay: float | None = None,
+        style: str | None = None,
     ) -> None:
         self._desc = desc
         self._fractions = fractions
         self._stream = stream if stream is not None else sys.stderr
-        self._delay = delay
+        self._delay = _PROGRESS_DELAY if delay is None else delay
+        if style is None:
+            isatty = getattr(self._stream, "isatty", None)
+            style = "off" if _QUIET.get() else ("bar" if callable(isatty) and isatty() else "lines")
+        if style not in ("bar", "lines", "off"):
+            raise ValueError(f"progress style must be 'bar', 'lines' or 'off', not {style!r}")
+        self._style = style
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._bar: Any = None
         self._thread: threading.Thread | None = None
+        self._started = 0.0
+        self._pending: str | None = None  # the stage line not yet written (lines: before the delay)
+        self._shown = False  # lines: something was written
+
+    @property
+    def style(self) -> str:
+        return self._style
 
     def __enter__(self) -> _Progress:
+        self._started = time.perf_counter()
+        if self._style == "off":
+            return self
+        if self._style == "lines":
+            self._pending = self._desc
+            if self._delay <= 0.0:
+                with self._lock:
+                    self._flush()
+            self._thread = threading.Thread(target=self._heartbeat, name="backstepping-progress", daemon=True)
+            self._thread.start()
+            return self
         from tqdm import tqdm
 
         self._bar = tqdm(
@@ -120,13 +154,27 @@ class _Progress:
         self._thread.start()
         return self
 
+    def _elapsed(self) -> float:
+        return time.perf_counter() - self._started
+
+    def _flush(self) -> None:
+        """Write the pending stage line (lines style; the lock is held)."""
+        if self._pending is not None:
+            self._stream.write(f"[{self._elapsed():6.1f} s] {self._pending}\n")
+            self._stream.flush()
+            self._pending = None
+            self._shown = True
+
     def _heartbeat(self) -> None:
         while not self._stop.wait(0.25):
             with self._lock:
-                self._bar.update(0)
+                if self._style == "bar":
+                    self._bar.update(0)
+                elif self._elapsed() >= self._delay:
+                    self._flush()
 
     def __call__(self, fraction: float) -> None:
-        if not math.isfinite(fraction):
+        if self._style != "bar" or not math.isfinite(fraction):
             return
         target = round(min(max(fraction, 0.0), 1.0) * self._TOTAL)
         with self._lock:
@@ -135,7 +183,14 @@ class _Progress:
 
     def stage(self, desc: str) -> None:
         """Name the stage now running."""
+        if self._style == "off":
+            return
         with self._lock:
+            if self._style == "lines":
+                self._pending = f"{self._desc}: {desc}"
+                if self._shown or self._elapsed() >= self._delay:
+                    self._flush()
+                return
             self._bar.set_description_str(f"{self._desc}: {desc}", refresh=False)
             self._bar.update(0)
 
@@ -146,7 +201,16 @@ class _Progress:
         if self._thread is not None:
             self._thread.join()
         with self._lock:
-            self._bar.close()
+            if self._style == "bar":
+                self._bar.close()
+            elif self._style == "lines" and self._shown:
+                state = "done" if exc_type is None else "stopped"
+                self._stream.write(f"[{self._elapsed():6.1f} s] {self._desc}: {state}\n")
+                self._stream.flush()
+
+
+#: seconds of work before the progress output appears (``_Progress``)
+_PROGRESS_DELAY = 1.0
 
 
 # ---------------------------------------------------------------------------------- check
@@ -258,10 +322,40 @@ class InputSignal:
         return np.stack([np.asarray(e(t=t), dtype=float) for e in self.expressions])
 
 
-def parse_inputs(sources: Sequence[str] | None, *, n_minus: int, t_end: float) -> InputSignal:
+def _not_finite_at(e: Expression, *, t_end: float, dt: float | None, n_out: int | None) -> float | None:
+    """The first time at which ``e`` is not finite: on the times the simulation evaluates u at
+    (the output times and :func:`~backstepping.simulate.integrate.forcing_times`, in chunks) where
+    ``dt`` and ``n_out`` are given, else on 4001 points of [0, t_end]; None where it is finite
+    everywhere there."""
+    if dt is None or n_out is None:
+        t = np.linspace(0.0, t_end, 4001)
+        bad = ~np.isfinite(e(t=t))
+        return float(t[np.argmax(bad)]) if np.any(bad) else None
+    from .simulate.integrate import forcing_times
+
+    t = np.linspace(0.0, t_end, max(n_out, 2))  # the output times (the results file's u)
+    bad = ~np.isfinite(e(t=t))
+    if np.any(bad):
+        return float(t[np.argmax(bad)])
+    chunk, start = 1 << 20, 0
+    while True:
+        t = forcing_times(t_end=t_end, dt=dt, n_out=n_out, start=start, count=chunk)
+        if t.size == 0:
+            return None
+        bad = ~np.isfinite(e(t=t))
+        if np.any(bad):
+            return float(t[np.argmax(bad)])
+        start += chunk
+
+
+def parse_inputs(
+    sources: Sequence[str] | None, *, n_minus: int, t_end: float, dt: float | None = None, n_out: int | None = None
+) -> InputSignal:
     """The input of ``--input``: none (u = 0), one expression for every component of u, or one
     per component (n_- of them).  Raises :class:`UsageError` or :class:`ExpressionError`-based
-    :class:`UsageError` naming the option, the occurrence and the offending token."""
+    :class:`UsageError` naming the option, the occurrence and the offending token.  An expression
+    that is not finite at a time the simulation evaluates it at (the step ``dt`` and ``n_out``
+    outputs given; else on 4001 points of [0, t_end]) is bad input too."""
     sources = list(sources) if sources else ["0"]
     if len(sources) not in (1, n_minus):
         raise UsageError(
@@ -277,9 +371,10 @@ def parse_inputs(sources: Sequence[str] | None, *, n_minus: int, t_end: float) -
         except ExpressionError as exc:
             tok = f" (offending token: {exc.token!r})" if exc.token else ""
             raise UsageError(where, f"{exc}{tok}") from None
-        samples = e(t=np.linspace(0.0, t_end, 4001))
-        if not np.all(np.isfinite(samples)):
-            raise UsageError(where, f"{src!r} is not finite on [0, {t_end:g}]")
+        bad = _not_finite_at(e, t_end=t_end, dt=dt, n_out=n_out)
+        if bad is not None:
+            raise UsageError(where, f"{src!r} is not finite at t = {bad:.6g} (a time of [0, {t_end:g}] at which the "
+                             "simulation evaluates u)")
         exprs.append(e)
     if len(exprs) == 1:
         exprs *= n_minus
@@ -409,7 +504,7 @@ def _read_design_file(path: str) -> Any:
     try:
         return read_design(p)
     except Exception as exc:  # noqa: BLE001 - whatever the NetCDF reader raises
-        raise UsageError("--design", f"{path}: not a design file ({type(exc).__name__}: {exc})") from None
+        raise UsageError("--design", f"{path}: not a design file ({exc})") from None
 
 
 def _gains_from_file(args: argparse.Namespace, plant: Plant, *, feedback: bool, observer: bool) -> _Gains:
@@ -487,12 +582,13 @@ def _mode_gains(args: argparse.Namespace, plant: Plant, progress: _Progress) -> 
         wanted = " and ".join(f"{opt} MU" for opt in ("--mu-c", "--mu-o")
                               if (opt == "--mu-c" and feedback) or (opt == "--mu-o" and observer))
         raise UsageError(missing[0], f"{what} --design DESIGN.nc or {wanted}")
+    _require_design_memory("--n", plant, n_grid=args.n, loops=int(feedback) + int(observer))
     g = _Gains(attrs={})
     if feedback:
         from .design.state_feedback import design_state_feedback
 
         progress.stage("designing the state feedback")
-        design = design_state_feedback(plant, mu_c=args.mu_c, n=args.n)
+        design = _designed("--mu-c", args.mu_c, args.n, lambda: design_state_feedback(plant, mu_c=args.mu_c, n=args.n))
         g.k_w, g.k_x = design.k_w, design.k_x
         g.attrs.update(mu_c=float(args.mu_c), alpha_c=float(design.alpha_c))
         g.verifications.append(design.verification)
@@ -500,7 +596,7 @@ def _mode_gains(args: argparse.Namespace, plant: Plant, progress: _Progress) -> 
         from .design.observer import design_observer
 
         progress.stage("designing the observer")
-        obs = design_observer(plant, mu_o=args.mu_o, n=args.n)
+        obs = _designed("--mu-o", args.mu_o, args.n, lambda: design_observer(plant, mu_o=args.mu_o, n=args.n))
         g.observer = obs.gains
         g.attrs.update(mu_o=float(obs.mu_o), alpha_o=float(obs.alpha_o))
         g.verifications.append(obs.verification)
@@ -553,10 +649,22 @@ def _simulate(args: argparse.Namespace, out: TextIO) -> int:
     validate_delay_options(args)
     plant = load_plant(args.plant)
     _require_form(args.mode, plant, path=str(args.plant))
-    u = parse_inputs(args.input, n_minus=plant.n_minus, t_end=args.t_end)
     from . import simulate as sim
+    from .simulate.loop import time_step
 
     options = _simulation_options(args)
+    u = parse_inputs(args.input, n_minus=plant.n_minus, t_end=args.t_end, dt=time_step(plant, options),
+                     n_out=options.n_out)
+    if args.mode in ("open-loop", "observer"):  # the plant runs open loop (u from --input)
+        from .spectrum import high_frequency_analysis
+
+        hf = high_frequency_analysis(plant)
+        if hf.unbounded:
+            sys.stderr.write(
+                f"{PROG}: warning: {args.plant}: the open loop is not exponentially bounded: {hf.reason}; a "
+                f"simulation of it (mode {args.mode}) depends on the grids (compare finer --n-w/--n-x) and the "
+                "results file records open_loop_bounded = 0\n"
+            )
     started = time.perf_counter()
     with _Progress(f"simulate ({args.mode})") as progress:
         g = _mode_gains(args, plant, progress)
@@ -616,6 +724,57 @@ def _verification_status(verifications: Sequence[Any], *, written: str) -> int:
 
 
 # --------------------------------------------------------------------------------- design
+def _require_design_memory(option: str, plant: Plant, *, n_grid: int, loops: int) -> None:
+    """Refuse a kernel grid whose design would not fit into the memory available now
+    (``resources.py``: the estimate, the sources of the available memory), saying what it needs."""
+    from .resources import BYTES_PER_POINT, FIXED_BYTES, available_memory, design_memory_bytes, format_bytes
+
+    need = design_memory_bytes(n_minus=plant.n_minus, n=plant.n, n_grid=n_grid, loops=loops)
+    budget = available_memory()
+    if need <= budget.bytes:
+        return
+    entries = (plant.n_minus + plant.n) ** 2
+    room = max(budget.bytes - FIXED_BYTES, 0) / (loops * BYTES_PER_POINT * entries)
+    largest = max(int(math.isqrt(int(room))) - 1, 0)
+    raise UsageError(
+        option,
+        f"{n_grid} cells would need about {format_bytes(need)} of memory for the kernels of this plant "
+        f"(n_- = {plant.n_minus}, n = {plant.n}, {'both designs' if loops > 1 else 'one design'}), and "
+        f"{format_bytes(budget.bytes)} are available ({budget.source}); the largest that fits is about {largest}",
+    )
+
+
+def _designed(option: str, mu: float, n_grid: int, run: Callable[[], Any]) -> Any:
+    """Run a design with floating-point overflow and invalid operations raising: a design parameter
+    whose kernels or gains are not finite is bad input naming ``option`` (for example --mu-c 1e308,
+    kernels growing like exp(sqrt(mu_c / theta))); a kernel solver that does not converge is named
+    with the remedies (exit status 1)."""
+    from .kernels._base import ConvergenceError
+
+    def refuse(detail: str) -> UsageError:
+        return UsageError(
+            option,
+            f"{mu:g} gives kernels or gains that are not finite in double precision ({detail}); "
+            f"the kernels grow like exp(sqrt(|mu| / theta)): choose a smaller |mu|",
+        )
+
+    try:
+        with np.errstate(over="raise", invalid="raise", divide="raise"):
+            return run()
+    except (FloatingPointError, OverflowError) as exc:
+        raise refuse(str(exc) or "overflow") from None
+    except ValueError as exc:
+        text = str(exc)
+        if any(word in text.lower() for word in ("finite", "nan", "inf")):
+            raise refuse(text) from None
+        raise
+    except ConvergenceError as exc:
+        raise ConvergenceError(
+            f"{exc} ({option.lstrip('-').replace('-', '_')} = {mu:g} on --n {n_grid} cells: a finer --n or a "
+            "smaller |mu| may converge)"
+        ) from None
+
+
 def _design(args: argparse.Namespace, out: TextIO) -> int:
     if args.mu_c is None and args.mu_o is None:
         raise UsageError("--mu-c/--mu-o", "give --mu-c MU (the state feedback), --mu-o MU (the observer) or both")
@@ -639,6 +798,7 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
         from .design.observer import require_strict_feedforward
 
         require_strict_feedforward(plant)
+    _require_design_memory("--n", plant, n_grid=args.n, loops=(args.mu_c is not None) + (args.mu_o is not None))
     from .results import plant_text, write_design
 
     variables: dict[str, Any] = {}
@@ -654,7 +814,8 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
             from .design.state_feedback import design_state_feedback
 
             progress.stage("state feedback: (app:k1), (Ke:fs), (app:k2), gains")
-            design = design_state_feedback(plant, mu_c=args.mu_c, n=args.n, inverse_hyperbolic=True)
+            design = _designed("--mu-c", args.mu_c, args.n, lambda: design_state_feedback(
+                plant, mu_c=args.mu_c, n=args.n, inverse_hyperbolic=True))
             kernels = design.kernels
             variables.update(state_feedback_variables(design))
             gains.update(state_feedback_gains(design))
@@ -670,7 +831,7 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
             from .design.observer import design_observer
 
             progress.stage("observer: (app:k1o), (Ke:fso), (app:k2o), gains")
-            obs = design_observer(plant, mu_o=args.mu_o, n=args.n)
+            obs = _designed("--mu-o", args.mu_o, args.n, lambda: design_observer(plant, mu_o=args.mu_o, n=args.n))
             variables.update(observer_variables(obs))
             gains.update(observer_gains(obs.gains))  # type: ignore[arg-type]
             z = np.asarray(obs.kernels.grid, dtype=float)
@@ -689,7 +850,14 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
         attrs.update({k: v for k, v in facts_design.items() if v is not None})
         attrs["plant"] = plant_text(plant)
         assert grid is not None
-        write_design(target, z=grid, variables=variables, attrs=attrs, gains=gains)
+        if args.format == "mat":
+            from .design.export import mat_contents
+            from .results import Design, write_mat
+
+            attrs.setdefault("version", __version__)
+            write_mat(target, mat_contents(Design(z=grid, variables=variables, attrs=attrs, gains=gains)))
+        else:
+            write_design(target, z=grid, variables=variables, attrs=attrs, gains=gains)
     facts.update(facts_design)
     facts["verification"] = {k: (v.as_json() if v is not None else None) for k, v in verifications.items()}
     if args.json:
@@ -702,6 +870,31 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
             if v is not None:
                 out.write(v.summary() + "\n")
     return _verification_status(list(verifications.values()), written=str(args.out))
+
+
+# --------------------------------------------------------------------------------- export
+def _export(args: argparse.Namespace, out: TextIO) -> int:
+    from .design.export import mat_contents
+    from .results import read_design, write_mat
+
+    source, target = Path(args.design), Path(args.mat)
+    if not source.is_file():
+        raise UsageError("DESIGN.nc", f"{source}: no such file")
+    if target.exists() and target.is_dir():
+        raise UsageError("--mat", f"{target} is a directory")
+    if target.resolve() == source.resolve():
+        raise UsageError("--mat", "would overwrite the design file")
+    try:
+        design = read_design(source)
+    except Exception:  # noqa: BLE001 - whatever the NetCDF reader raises
+        raise UsageError("DESIGN.nc", f"{source}: not a design file (NetCDF written by `backstepping design`)") from None
+    try:
+        contents = mat_contents(design)
+    except ValueError as exc:
+        raise UsageError("DESIGN.nc", f"{source}: cannot be exported: {exc}") from None
+    write_mat(target, contents)
+    out.write(f"wrote {target} (gains {', '.join(design.gains)}) from {source}\n")
+    return EXIT_OK
 
 
 # ---------------------------------------------------------------------------------- paper
@@ -798,6 +991,11 @@ def build_parser() -> argparse.ArgumentParser:
     design.add_argument("--out", required=True, metavar="DESIGN.nc", help="the design file to write")
     design.add_argument("--n", type=int, default=200, metavar="N", help="cells of the kernel grids (default 200)")
     design.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+    design.add_argument(
+        "--format", choices=("netcdf", "mat"), default="netcdf",
+        help="netcdf: the design file (default); mat: a MATLAB file of the gains, their abscissae and singular "
+        "terms, alpha_c/alpha_o and the plant text (docs/design-file.md)",
+    )
     design.set_defaults(handler=_design)
 
     paper = sub.add_parser(
@@ -809,6 +1007,20 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--out", default="paper-results", metavar="DIR", help="output folder (default paper-results/)")
     paper.set_defaults(handler=_paper)
     add_robustness_parser(sub)
+
+    export = sub.add_parser(
+        "export",
+        help="write a design file's gains as a MATLAB file",
+        description="Write the exact gains of a design file (their abscissae, values and singular terms), "
+        "L_0, L_1, alpha_c/alpha_o, mu_c/mu_o and the plant text as a MATLAB file (docs/design-file.md).",
+    )
+    export.add_argument("design", metavar="DESIGN.nc", help="a design file written by `backstepping design`")
+    export.add_argument("--mat", required=True, metavar="OUT.mat", help="the MATLAB file to write")
+    export.set_defaults(handler=_export)
+
+    for command in sub.choices.values():  # every command: --quiet
+        if "--quiet" not in command._option_string_actions:
+            command.add_argument("--quiet", action="store_true", help="no progress output on stderr")
     return parser
 
 
@@ -862,6 +1074,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help, --version
         return int(exc.code) if isinstance(exc.code, int) else EXIT_OK
     handler: Callable[[argparse.Namespace, TextIO], int] = args.handler
+    quiet = _QUIET.set(bool(getattr(args, "quiet", False)))
     try:
         return handler(args, out)
     except (UsageError, PlantError, ExpressionError) as exc:
@@ -872,8 +1085,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         _error("interrupted", err)
         return EXIT_FAILURE
     except Exception as exc:  # noqa: BLE001 - the contract: 1 for anything else
-        _error(f"{type(exc).__name__}: {exc}", err)
+        _error(_describe_failure(exc), err)
         return EXIT_FAILURE
+    finally:
+        _QUIET.reset(quiet)
+
+
+def _describe_failure(exc: BaseException) -> str:
+    """The message of an unexpected failure (exit status 1), without the exception's class name."""
+    from .kernels._base import ConvergenceError
+
+    text = str(exc).strip()
+    if isinstance(exc, MemoryError):
+        return f"out of memory{': ' + text if text else ''}"
+    if isinstance(exc, ConvergenceError):
+        return f"a kernel solver did not converge: {text}"
+    if isinstance(exc, KeyError):
+        return f"missing entry {text}: an internal failure, please report it with the command line"
+    return text or "an internal failure without a message: please report it with the command line"
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -74,7 +74,11 @@ def _compile(node: ast.AST, source: str, variables: frozenset[str], used: set[st
                 source=source,
                 token=_token(node, source),
             )
-        v = float(value)
+        try:
+            v = np.float64(value)  # numpy arithmetic: 1/0 is inf (then refused as not finite), not ZeroDivisionError
+        except OverflowError:
+            raise ExpressionError(f"the number {_token(node, source)} is too large", source=source,
+                                  token=_token(node, source)) from None
         return lambda env: v
     if isinstance(node, ast.Name):
         name = node.id
@@ -82,7 +86,7 @@ def _compile(node: ast.AST, source: str, variables: frozenset[str], used: set[st
             used.add(name)
             return lambda env: env[name]
         if name in CONSTANTS:
-            c = CONSTANTS[name]
+            c = np.float64(CONSTANTS[name])
             return lambda env: c
         if name in FUNCTIONS:
             raise ExpressionError(
@@ -182,7 +186,10 @@ def parse_expression(source: str | int | float, *, variables: frozenset[str] | s
     if isinstance(source, bool):
         raise ExpressionError("a boolean is not a number", source=str(source), token=str(source))
     if isinstance(source, (int, float)):
-        v = float(source)
+        try:
+            v = np.float64(source)
+        except OverflowError:
+            raise ExpressionError(f"the number {source} is too large", source=str(source), token=str(source)) from None
         return Expression(
             source=repr(source), raw=source, variables=variables, used=frozenset(), _eval=lambda env: v
         )

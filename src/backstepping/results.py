@@ -15,7 +15,9 @@ variable                dimensions           meaning
 ======================  ===================  ==============================================
 
 and the attributes ``mode``, ``mu_c``, ``mu_o``, ``alpha_c``, ``alpha_o`` (where they apply),
-``plant`` (the plant file's text) and ``version``.  The design file holds one variable per kernel
+``plant`` (the plant file's text), ``open_loop_bounded`` (1 where the plant's open loop is
+exponentially bounded, 0 where ``check`` finds it is not; an extension of the contract, written
+where the plant is given as a :class:`~backstepping.plant.Plant`) and ``version``.  The design file holds one variable per kernel
 or matrix function ``X`` with dimensions ``(X_row, X_col[, z][, zeta])`` on one common uniform
 grid of [0, 1], rows and columns numbered from 1, NaN outside the kernel's domain.  A function
 of one argument that jumps carries the variable attribute ``breakpoints`` (the points where it
@@ -63,6 +65,7 @@ __all__ = [
     "write_design",
     "read_design",
     "plant_text",
+    "open_loop_bounded",
     "write_atomically",
     "write_mat",
 ]
@@ -167,8 +170,19 @@ def _attrs(
         if value is not None:
             attrs[key] = float(value)
     attrs["plant"] = plant if isinstance(plant, str) else plant_text(plant)
+    if not isinstance(plant, str):
+        attrs["open_loop_bounded"] = int(open_loop_bounded(plant))
     attrs["version"] = _version()
     return attrs
+
+
+def open_loop_bounded(plant: Plant) -> bool:
+    """Whether the open loop (u = 0) of ``plant`` is exponentially bounded, as ``check`` finds it:
+    False where the algebraic high-frequency test finds root chains with Re s ~ log|s|
+    (:func:`backstepping.spectrum.high_frequency_analysis`; both paper examples)."""
+    from .spectrum import high_frequency_analysis
+
+    return not high_frequency_analysis(plant).unbounded
 
 
 def _array(name: str, value: object, ndim: int) -> np.ndarray:

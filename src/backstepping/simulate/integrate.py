@@ -15,7 +15,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["IntegrationResult", "integrate_dae", "consistent_initial_state", "pure_algebraic_rows", "GAMMA"]
+__all__ = [
+    "IntegrationResult", "integrate_dae", "consistent_initial_state", "pure_algebraic_rows", "GAMMA", "forcing_times"]
 
 GAMMA = 1.0 - 1.0 / np.sqrt(2.0)
 
@@ -72,9 +73,7 @@ def integrate_dae(
     """
     if t_end <= 0:
         raise ValueError("t_end must be positive")
-    n_intervals = max(n_out - 1, 1)
-    steps_per_out = max(1, int(np.ceil(t_end / n_intervals / dt - 1e-9)))
-    h = t_end / (n_intervals * steps_per_out)
+    n_intervals, steps_per_out, h = _steps(t_end=t_end, dt=dt, n_out=n_out)
     g = GAMMA
     M = sp.csc_matrix(M)
     A = sp.csr_matrix(A)
@@ -104,6 +103,25 @@ def integrate_dae(
             if progress is not None:
                 progress(step / total)
     return IntegrationResult(t=t_out, X=X_out, dt=h, steps=total, factorisation_nnz=nnz)
+
+
+def _steps(*, t_end: float, dt: float, n_out: int) -> tuple[int, int, float]:
+    """(output intervals, steps per interval, step h) of :func:`integrate_dae`."""
+    n_intervals = max(n_out - 1, 1)
+    steps_per_out = max(1, int(np.ceil(t_end / n_intervals / dt - 1e-9)))
+    return n_intervals, steps_per_out, t_end / (n_intervals * steps_per_out)
+
+
+def forcing_times(*, t_end: float, dt: float, n_out: int, start: int = 0, count: int | None = None) -> np.ndarray:
+    """The times at which :func:`integrate_dae` evaluates the forcing r(t) (and so the input u):
+    0, then for every step k the stage time (k + gamma) h and the step's end (k + 1) h, in that
+    order; ``start``/``count`` select a slice of them (for long runs)."""
+    n_intervals, steps_per_out, h = _steps(t_end=t_end, dt=dt, n_out=n_out)
+    total = 1 + 2 * n_intervals * steps_per_out
+    stop = total if count is None else min(total, start + count)
+    j = np.arange(start, stop, dtype=float)
+    step = np.floor((j - 1.0) / 2.0)
+    return np.where(j == 0.0, 0.0, np.where(j % 2 == 1.0, (step + GAMMA) * h, (step + 1.0) * h))
 
 
 def _block_solver(S: sp.csr_matrix, split: int) -> tuple[Callable[[np.ndarray], np.ndarray], int]:

@@ -66,6 +66,12 @@ def _default_dt(plant: Plant, n_x: int) -> float:
     return (1.0 / n_x) / float(np.max(np.abs(plant.Lambda(zs))))
 
 
+def time_step(plant: Plant, options: SimulationOptions) -> float:
+    """The time step asked of the integrator: ``options.dt``, or the CFL step h_x / max|lambda|
+    (the integrator shrinks it to hit the output times: :func:`.integrate.forcing_times`)."""
+    return options.dt if options.dt is not None else _default_dt(plant, options.n_x)
+
+
 def simulate_discrete(
     disc: DiscretePlant,
     *,
