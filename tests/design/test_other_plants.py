@@ -442,7 +442,7 @@ def _fine_check(plant, mu_c: float, design):  # type: ignore[no-untyped-def]
         return close_loop(disc, feedback_matrix(disc, k_w=design.k_w, k_x=design.k_x))
 
     return verify_spectrum(loop="controller", pencil=pencil, target=target_eigenvalues(plant, count=3) - mu_c,
-                           n_w=(96, 192), n_x=384)
+                           levels=(((96, 192), 384),))
 
 
 @pytest.mark.parametrize("entry", [(1, 2), (2, 1)], ids=["above-diagonal", "below-diagonal"])

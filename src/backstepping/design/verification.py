@@ -20,6 +20,13 @@ eigenvalue error is removed by Richardson extrapolation over n_w and 2 n_w (``VE
 hyperbolic grid (``VERIFY_N_X``) resolves the transport well enough that its spurious modes (the
 discrete transport does not vanish in finite time) stay far to the left of the targets compared.
 
+The check verifies its own grids: it runs on two levels of grids (``VERIFY_LEVELS``: (n_w pair,
+n_x) = ((48, 96), 192) and ((96, 192), 384)) and takes the finer; where the two differ by more
+than a quarter of the tolerance (a gain with features finer than the coarse grid: a 4x2 observer
+with H_3^3 moved by 9e-3 between them, then by 3e-4 on the next), it refines once more
+(((192, 384), 768)).  ``check_error`` is the last difference between levels: the check's own error
+estimate, reported next to ``relative_error``.
+
 Pass criterion: each target eigenvalue t_k with |t_k| <= ``COMPARE_SPAN`` |t_1| (of the three
 reported) has a discrete eigenvalue within ``tolerance * |t_k|``, and no discrete eigenvalue found
 lies to the right of t_1 + tolerance * |t_1|.  ``relative_error`` is the largest of those relative
@@ -53,9 +60,12 @@ __all__ = [
 
 #: relative tolerance of the spectrum check (measured: ``docs/verification.md``)
 VERIFY_TOLERANCE = 5e-3
-#: the Richardson pair of parabolic grids and the hyperbolic grid of the check
-VERIFY_N_W = (48, 96)
-VERIFY_N_X = 192
+#: the levels of the check's grids: (Richardson pair of parabolic grids, hyperbolic grid); the
+#: first two always run, the third where they disagree (module docstring)
+VERIFY_LEVELS: tuple[tuple[tuple[int, int], int], ...] = (((48, 96), 192), ((96, 192), 384), ((192, 384), 768))
+#: the levels agree when their nearest eigenvalues to the compared targets differ by at most this
+#: fraction of the tolerance
+LEVEL_AGREEMENT = 0.25
 #: target eigenvalues reported
 COUNT = 3
 #: those with |t_k| <= COMPARE_SPAN |t_1| are compared: the check's own grid error grows with
@@ -91,6 +101,9 @@ class SpectrumVerification:
     n_x: int
     seconds: float
     eigenvalues: np.ndarray = field(repr=False)
+    #: the check's own error estimate: the change of the compared eigenvalues (relative) between
+    #: its last two levels of grids
+    check_error: float = float("nan")
 
     def as_json(self) -> dict[str, Any]:
         """The ``verification`` entry of ``design --json`` (``docs/verification.md``)."""
@@ -103,6 +116,7 @@ class SpectrumVerification:
             "errors": [num(e) for e in self.errors],
             "compared": int(self.compared),
             "relative_error": num(self.relative_error),
+            "check_error": num(self.check_error),
             "tolerance": float(self.tolerance),
             "passed": bool(self.passed),
         }
@@ -172,20 +186,41 @@ def _richardson(coarse: np.ndarray, fine: np.ndarray, ratio: float) -> np.ndarra
     return out
 
 
+def _nearest(ev: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """The eigenvalue of ``ev`` nearest to each target (NaN where there is none)."""
+    if ev.size == 0:
+        return np.full(targets.shape, np.nan + 0j)
+    return np.array([ev[int(np.argmin(np.abs(ev - t)))] for t in targets])
+
+
 def verify_spectrum(
     *, loop: str, pencil: Callable[[int, int], Pencil], target: np.ndarray,
-    tolerance: float = VERIFY_TOLERANCE, n_w: tuple[int, int] = VERIFY_N_W, n_x: int = VERIFY_N_X,
+    tolerance: float = VERIFY_TOLERANCE,
+    levels: tuple[tuple[tuple[int, int], int], ...] = VERIFY_LEVELS,
 ) -> SpectrumVerification:
-    """Compare the rightmost eigenvalues of ``pencil(n_w, n_x)`` (extrapolated over the pair
-    ``n_w``) with ``target`` (the pass criterion of the module docstring)."""
+    """Compare the rightmost eigenvalues of ``pencil(n_w, n_x)`` (extrapolated over each level's
+    pair of n_w) with ``target`` (the pass criterion and the levels of the module docstring)."""
     started = time.perf_counter()
     target = np.asarray(target, dtype=float)
     compared = target[np.abs(target) <= COMPARE_SPAN * abs(target[0])]
     shifts = _shifts(compared)
-    found = [pencil_eigenvalues_near(*pencil(nw, n_x), shifts, k=8) for nw in n_w]
-    ev = _richardson(found[0], found[1], n_w[1] / n_w[0])
-    ev = ev[np.argsort(-ev.real, kind="stable")]
     scale = np.maximum(np.abs(target), 1e-12)
+
+    def level(n_w: tuple[int, int], n_x: int) -> np.ndarray:
+        found = [pencil_eigenvalues_near(*pencil(nw, n_x), shifts, k=8) for nw in n_w]
+        ev = _richardson(found[0], found[1], n_w[1] / n_w[0])
+        return ev[np.argsort(-ev.real, kind="stable")]
+
+    ev = level(*levels[0])
+    used = levels[0]
+    check_error = float("nan")
+    for lv in levels[1:]:
+        finer = level(*lv)
+        change = np.abs(_nearest(finer, compared) - _nearest(ev, compared)) / scale[: compared.size]
+        check_error = float(np.max(change)) if np.all(np.isfinite(change)) else float("inf")
+        ev, used = finer, lv
+        if check_error <= LEVEL_AGREEMENT * tolerance:
+            break
     errors = np.array([np.min(np.abs(ev - t)) / s if ev.size else np.inf for t, s in zip(target, scale, strict=True)])
     excess = max(0.0, float((ev[0].real - target[0]) / scale[0])) if ev.size else np.inf
     rel = float(max(np.max(errors[: compared.size]), excess))
@@ -193,7 +228,8 @@ def verify_spectrum(
     return SpectrumVerification(
         loop=loop, rightmost=rightmost, target=target, errors=errors, right_excess=excess,
         relative_error=rel, tolerance=float(tolerance), passed=bool(rel <= tolerance), compared=int(compared.size),
-        n_w=tuple(n_w), n_x=int(n_x), seconds=time.perf_counter() - started, eigenvalues=ev,
+        n_w=tuple(used[0]), n_x=int(used[1]), seconds=time.perf_counter() - started, eigenvalues=ev,
+        check_error=check_error,
     )
 
 
