@@ -264,8 +264,9 @@ def _omega_grid(plant: Plant, options: RobustnessOptions, n_x: int) -> np.ndarra
     lam_min = float(np.min(np.abs(plant.Lambda(np.linspace(0.0, 1.0, 201)))))
     omega_max = options.resolved_fraction * n_x * lam_min
     # denser at low frequency, where the gains act (geometric below 1, uniform above)
+    # omega = 0 first (L(0) is real: a real eigenvalue l gives a root s = 0 at g = 1/l)
     low = np.geomspace(1e-3, 1.0, 60, endpoint=False)
-    return np.concatenate([low, np.linspace(1.0, omega_max, options.n_omega)])
+    return np.concatenate([[0.0], low, np.linspace(1.0, omega_max, options.n_omega)])
 
 
 def _refine_roots(f: Callable[[float], float], grid: np.ndarray, values: np.ndarray) -> list[float]:
@@ -406,19 +407,31 @@ class DelayMargin:
     converged: bool = True
 
 
+def _pairs(e0: np.ndarray, e1: np.ndarray) -> list[tuple[complex, complex]]:
+    """The eigenvalues at two neighbouring frequencies matched branch by branch (nearest first;
+    ``eigvals`` returns them in no particular order)."""
+    left = list(range(e1.size))
+    out = []
+    for i in np.argsort(np.abs(e0)):
+        j = min(left, key=lambda k: abs(e1[k] - e0[i]))
+        left.remove(j)
+        out.append((complex(e0[i]), complex(e1[j])))
+    return out
+
+
 def _crossings(L: np.ndarray, omegas: np.ndarray) -> list[tuple[float, float]]:
     """(delta, omega) with e^{i omega delta} an eigenvalue of L(i omega) of modulus 1 (grid level)."""
     ell = np.linalg.eigvals(L)  # (K, m)
-    f = np.prod(np.abs(ell) - 1.0, axis=1)
     out: list[tuple[float, float]] = []
-    for k in np.nonzero(np.sign(f[:-1]) * np.sign(f[1:]) < 0)[0]:
-        # linear interpolation of the unit-modulus eigenvalue between the two frequencies
-        j = int(np.argmin(np.abs(np.abs(ell[k]) - 1.0) + np.abs(np.abs(ell[k + 1]) - 1.0)))
-        a, b = abs(ell[k, j]) - 1.0, abs(ell[k + 1, j]) - 1.0
-        t = a / (a - b) if a != b else 0.5
-        w = float(omegas[k] + t * (omegas[k + 1] - omegas[k]))
-        ph = float(np.angle(ell[k, j] + t * (ell[k + 1, j] - ell[k, j]))) % (2.0 * math.pi)
-        out.append((ph / w, w))
+    for k in range(len(omegas) - 1):
+        for a0, a1 in _pairs(ell[k], ell[k + 1]):
+            fa, fb = abs(a0) - 1.0, abs(a1) - 1.0
+            if fa * fb < 0:
+                t = fa / (fa - fb)
+                w = float(omegas[k] + t * (omegas[k + 1] - omegas[k]))
+                ph = float(np.angle(a0 + t * (a1 - a0))) % (2.0 * math.pi)
+                if w > 0.0:
+                    out.append((ph / w, w))
     return out
 
 
@@ -542,20 +555,19 @@ class GainMargin:
 
 
 def _real_axis_crossings(L: np.ndarray, omegas: np.ndarray) -> list[tuple[float, float]]:
-    """(g, omega) with g l = 1 for a real eigenvalue l of L(i omega) (ω = 0 included as l(0))."""
+    """(g, omega) with g l = 1 for a real eigenvalue l of L(i omega) (omega = 0 included as l(0))."""
     ell = np.linalg.eigvals(L)
     out: list[tuple[float, float]] = []
-    f = np.prod(ell.imag, axis=1)
-    for k in np.nonzero(np.sign(f[:-1]) * np.sign(f[1:]) < 0)[0]:
-        j = int(np.argmin(np.abs(ell[k].imag) + np.abs(ell[k + 1].imag)))
-        a, b = ell[k, j].imag, ell[k + 1, j].imag
-        t = a / (a - b) if a != b else 0.5
-        lr = float((ell[k, j] + t * (ell[k + 1, j] - ell[k, j])).real)
-        if lr != 0.0:
-            out.append((1.0 / lr, float(omegas[k] + t * (omegas[k + 1] - omegas[k]))))
-    for lr in ell[0].real:  # the lowest frequency stands for omega = 0 (L(0) is real)
-        if lr != 0.0:
-            out.append((1.0 / float(lr), 0.0))
+    for k in range(len(omegas) - 1):
+        for a0, a1 in _pairs(ell[k], ell[k + 1]):
+            if a0.imag * a1.imag < 0:
+                t = a0.imag / (a0.imag - a1.imag)
+                lr = float((a0 + t * (a1 - a0)).real)
+                if lr != 0.0:
+                    out.append((1.0 / lr, float(omegas[k] + t * (omegas[k + 1] - omegas[k]))))
+    for l0 in ell[0]:  # omega = 0: a real eigenvalue of L(0), a root at s = 0
+        if l0.real != 0.0 and abs(l0.imag) <= 1e-8 * abs(l0):
+            out.append((1.0 / float(l0.real), 0.0))
     return out
 
 
