@@ -645,6 +645,9 @@ class ObserverDesign:
     gains: object  # ObserverGains
     L_tilde_w: np.ndarray = field(repr=False)  # (N+1, m, m) on the grid
     verification: object = None  # SpectrumVerification of the error system (None: not verified)
+    #: wall-clock seconds of each stage: kernels (app:k1o), couplings (H-bar), decoupling (Ke:fso),
+    #: cascade (app:k2o), gains (obsgain1)/(obsgain2), verification
+    stage_seconds: dict[str, float] = field(default_factory=dict, compare=False)
 
     @property
     def plant(self) -> Plant:
@@ -686,11 +689,15 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200, verify: bool = T
     from ..kernels.cascade import solve_observer_cascade_kernel
     from ..simulate.feedback import GainFunction
     from ..simulate.observer import ObserverGains
-    from .state_feedback import _one_sided_limit, _positional, require_finite_gain
+    from .state_feedback import _one_sided_limit, _positional, _StageClock, require_finite_gain
 
+    clock = _StageClock()
     kernels = observer_kernels(plant, mu_o=mu_o, n=n)
+    clock.lap("kernels")
     couplings = observer_couplings(kernels)
+    clock.lap("couplings")
     Nt = observer_decoupling_equations(kernels, couplings)
+    clock.lap("decoupling")
     m, ntot = plant.n_minus, plant.n
     z = kernels.grid
     G32 = plant.block("G3_2").value()
@@ -720,6 +727,7 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200, verify: bool = T
 
     Q = solve_observer_cascade_kernel(lam_minus=_positional(plant.lam[:m]),
                                       gamma_bar_reg=gamma_reg, gamma_bar_sing=gamma_sing, n=n)
+    clock.lap("cascade")
     # ^-L~(z) = -Q-bar(z, 0) Lambda^-(0) (obsg2a) = -Lambda^-(z) Y^T(1, 1 - z): singular part
     # c_L z^{-1/2}, c_L[i, j] = -lambda_i(0) c_Y[j, i] for the diagonal-type entries of the mirror
     bt = Q.mirror.boundary_trace  # type: ignore[attr-defined]
@@ -854,6 +862,9 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200, verify: bool = T
     )
     from .verification import verify_observer
 
+    clock.lap("gains")
     verification = verify_observer(plant, mu_o=mu_o, gains=gains) if verify else None
+    if verify:
+        clock.lap("verification")
     return ObserverDesign(kernels=kernels, couplings=couplings, N_tilde=Nt, Q=Q, gamma_sing=gamma_sing,
-                          gains=gains, L_tilde_w=Ltw, verification=verification)
+                          gains=gains, L_tilde_w=Ltw, verification=verification, stage_seconds=clock.seconds)

@@ -8,6 +8,8 @@ the gains of (sff1), (sfb2)) build on the result.
 
 from __future__ import annotations
 
+import time
+
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -402,6 +404,9 @@ class StateFeedbackDesign:
     k_w: object  # GainFunction
     k_x: object  # GainFunction
     verification: object = None  # SpectrumVerification of the closed loop (None: not verified)
+    #: wall-clock seconds of each stage: kernels (app:k1), couplings (G~), decoupling (Ke:fs),
+    #: cascade (app:k2), gains (sff1)/(sfb2), verification (``benchmarks/design.py`` prints them)
+    stage_seconds: dict[str, float] = field(default_factory=dict, compare=False)
 
     @property
     def plant(self) -> Plant:
@@ -544,9 +549,13 @@ def design_state_feedback(
     from ..kernels.cascade import solve_cascade_kernel
     from .verification import verify_state_feedback
 
+    clock = _StageClock()
     kernels = controller_kernels(plant, mu_c=mu_c, n=n, inverse_hyperbolic=inverse_hyperbolic)
+    clock.lap("kernels")
     couplings = transformed_couplings(kernels)
+    clock.lap("couplings")
     N = decoupling_equations(kernels, couplings)
+    clock.lap("decoupling")
     m = plant.n_minus
     z = kernels.grid
     H31 = plant.block("H3_1").value()
@@ -562,12 +571,29 @@ def design_state_feedback(
 
     gamma_sing = N.flux_singular_coefficient @ H31
     Q = solve_cascade_kernel(lam_minus=_positional(plant.lam[:m]), gamma_reg=gamma_reg, gamma_sing=gamma_sing, n=n)
+    clock.lap("cascade")
     k_w, k_x = feedback_gains(kernels, N, Q)
+    clock.lap("gains")
     verification = verify_state_feedback(plant, mu_c=mu_c, k_w=k_w, k_x=k_x) if verify else None
+    if verify:
+        clock.lap("verification")
     return StateFeedbackDesign(
         kernels=kernels, couplings=couplings, N=N, Q=Q, gamma_sing=gamma_sing, k_w=k_w, k_x=k_x,
-        verification=verification,
+        verification=verification, stage_seconds=clock.seconds,
     )
+
+
+class _StageClock:
+    """Wall-clock seconds per stage of a design (diagnostics, like a solver's iteration count)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.seconds[stage] = now - self._last
+        self._last = now
 
 
 def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64):  # type: ignore[no-untyped-def]
