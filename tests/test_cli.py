@@ -1180,3 +1180,224 @@ def test_design_file_keeps_interior_singular_points_of_k_x(tmp_path: Path) -> No
     no_points = feedback_matrix(disc, k_w=design.k_w, k_x=gains_from_design(
         d.z, d["k_w"], d["k_x"], d["k_x_singular"])[1]).toarray()
     assert np.max(np.abs(no_points - K0)) > 2 * np.max(np.abs(K1 - K0))
+
+
+# ------------------------------------------------------- issue 10: exact gains, MATLAB, failures
+def test_simulate_from_the_design_file_equals_simulate_with_mu(
+    both_designs: tuple[Path, dict[str, object]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """simulate --design (the exact gains of the file) and simulate --mu-c --mu-o (designed in
+    memory, same --n) give the same trajectories: the compensator of example 2 (both designs)."""
+    design, _ = both_designs
+    runs = {}
+    for label, source in (("file", ["--design", design]), ("memory", ["--mu-c", "3", "--mu-o", "6", "--n", "40"])):
+        out = tmp_path / f"{label}.nc"
+        code, _, err = run(["simulate", EX2, "--mode", "compensator", *source, "--t-end", "0.5", "--out", out,
+                            *FAST], capsys)
+        assert code == 0, err
+        runs[label] = read_results(out)
+    for name in ("w", "x", "u", "norm", "w_hat", "x_hat", "error_norm"):
+        a, b = getattr(runs["file"], name), getattr(runs["memory"], name)
+        assert np.max(np.abs(a - b)) <= 1e-8 * np.max(np.abs(b)), name
+
+
+def test_a_design_file_of_the_older_layout_is_read_with_a_warning(
+    both_designs: tuple[Path, dict[str, object]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A file of layout 1 (gains on the common grid only, no attribute design_layout) still
+    simulates, and says that its gains are rebuilt approximately."""
+    design, _ = both_designs
+    with xr.open_dataset(design) as ds:
+        ds = ds.load()
+    gains = ds.attrs["exact_gains"].split()
+    old = ds.drop_vars([v for v in ds.variables if any(str(v).startswith(f"{g}_") and str(v)[len(g) + 1:] in
+                                                        ("abscissa", "values", "term_at", "term_side", "term_coefficient")
+                                                        for g in gains)])
+    del old.attrs["exact_gains"], old.attrs["design_layout"]
+    old.encoding.pop("unlimited_dims", None)  # the exact gains' empty term dimensions
+    old.to_netcdf(tmp_path / "old.nc", engine="h5netcdf")
+    assert read_design(tmp_path / "old.nc").layout == 1
+    code, _, err = run(["simulate", EX2, "--mode", "compensator", "--design", tmp_path / "old.nc", "--t-end", "0.2",
+                        "--out", tmp_path / "r.nc", *FAST], capsys)
+    assert code == 0, err
+    assert "older layout" in err and "design it again" in err
+    code, _, err = run(["export", tmp_path / "old.nc", "--mat", tmp_path / "old.mat"], capsys)
+    assert code == 2 and "layout 1" in err and not (tmp_path / "old.mat").exists()
+
+
+def test_design_format_mat_and_export(
+    both_designs: tuple[Path, dict[str, object]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """design --format mat writes what export writes from the design file: loadable with
+    scipy.io.loadmat, the gains reproduce u (int k_w w + int k_x x) for a test state to 1e-12 with
+    the README's MATLAB recipe, and it holds alpha_c, alpha_o and the plant text."""
+    import scipy.io
+
+    from backstepping.design.export import feedback_gains_from_file
+    from backstepping.simulate.feedback import feedback_matrix
+    from backstepping.simulate.system import discretise
+
+    from .design.test_export import matlab_gain_integral, sample_state
+
+    design, _ = both_designs
+    exported = tmp_path / "exported.mat"
+    code, out, err = run(["export", design, "--mat", exported], capsys)
+    assert code == 0, err
+    assert files(tmp_path) == ["exported.mat"] and "k_x" in out
+    # design --format mat: the design's own gains (example 1 on a coarse grid)
+    from backstepping.design.state_feedback import design_state_feedback
+
+    direct = tmp_path / "direct.mat"
+    code, _, err = run(["design", EX1, "--mu-c", "3", "--n", "20", "--format", "mat", "--out", direct, "--quiet"], capsys)
+    assert code in (0, 3), err
+    b = scipy.io.loadmat(direct)
+    assert {"k_w_abscissa", "k_x_values", "k_x_term_at", "mu_c", "alpha_c", "plant", "version"} <= set(b)
+    assert "L_values" not in b and "alpha_o" not in b
+    mine = design_state_feedback(load_plant(EX1), mu_c=3.0, n=20, inverse_hyperbolic=True, verify=False)
+    np.testing.assert_array_equal(b["k_x_abscissa"].ravel(), mine.k_x.zeta)
+    np.testing.assert_array_equal(b["k_x_values"], mine.k_x.values)
+    np.testing.assert_array_equal(b["k_x_term_coefficient"][0], mine.k_x.singular)
+    a = scipy.io.loadmat(exported)
+    keys = {k for k in a if not k.startswith("__")}
+    assert a["alpha_c"][0, 0] == pytest.approx(ALPHA_C, abs=1e-6) and a["alpha_o"][0, 0] == pytest.approx(ALPHA_O, abs=1e-6)
+    assert str(a["plant"][0]) == EX2.read_text(encoding="utf-8")
+    assert {"k_w_values", "k_x_abscissa", "k_x_term_coefficient", "L_term_side", "L_0", "L_1"} <= keys
+    k_w, k_x = feedback_gains_from_file(read_design(design))
+    disc = discretise(load_plant(EX2), n_w=24, n_x=96)
+    W, X, state = sample_state(disc)
+    mine = feedback_matrix(disc, k_w=k_w, k_x=k_x) @ state
+    theirs = matlab_gain_integral(a, "k_w", disc.grid_w.nodes, W) + matlab_gain_integral(a, "k_x", disc.grid_x.nodes, X)
+    assert np.max(np.abs(theirs - mine)) <= 1e-12 * np.max(np.abs(mine))
+
+
+def test_export_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run(["export", tmp_path / "none.nc", "--mat", tmp_path / "o.mat"], capsys)
+    assert code == 2 and "no such file" in err
+    (tmp_path / "bad.nc").write_text("not netcdf")
+    code, _, err = run(["export", tmp_path / "bad.nc", "--mat", tmp_path / "o.mat"], capsys)
+    assert code == 2 and "not a design file" in err and "Error" not in err
+    assert files(tmp_path) == ["bad.nc"]
+
+
+def test_design_refuses_a_grid_that_does_not_fit_into_memory(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """design --n 100000000: refused before any allocation, saying how much it would need."""
+    started = time.perf_counter()
+    code, out, err = run(["design", EX1, "--mu-c", "3", "--n", "100000000", "--out", tmp_path / "d.nc"], capsys)
+    assert code == 2 and out == ""
+    assert "--n" in err and "would need about" in err and "EiB" in err and "available" in err and "largest" in err
+    assert "MemoryError" not in err
+    assert files(tmp_path) == []
+    code, _, err = run(["simulate", EX1, "--mode", "state-feedback", "--mu-c", "3", "--n", "100000000", "--t-end", "1",
+                        "--out", tmp_path / "r.nc"], capsys)
+    assert code == 2 and "--n" in err and "would need about" in err
+    assert files(tmp_path) == []
+    assert time.perf_counter() - started >= 0.0  # (no timing asserted: the refusal comes before the design)
+
+
+@pytest.mark.parametrize("option, value", [("--mu-c", "1e308"), ("--mu-o", "1e308")])
+def test_design_refuses_a_mu_whose_kernels_are_not_finite(
+    option: str, value: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    plant = EX1 if option == "--mu-c" else EX2
+    code, out, err = run(["design", plant, option, value, "--n", "20", "--out", tmp_path / "d.nc"], capsys)
+    assert code == 2 and out == ""
+    assert option in err and "not finite" in err and "smaller" in err
+    assert "ValueError" not in err and "Traceback" not in err
+    assert files(tmp_path) == []
+
+
+def test_simulate_refuses_an_input_that_is_not_finite_on_the_time_grid(
+    bounded_plant: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """1/0, and an input infinite only at a stage time of the integrator (not at an output time):
+    any input not finite at a time the simulation evaluates it at is bad input."""
+    from backstepping.simulate.integrate import forcing_times
+    from backstepping.simulate.loop import SimulationOptions, time_step
+
+    options = SimulationOptions(n_w=8, n_x=32, n_out=21)
+    times = forcing_times(t_end=0.25, dt=time_step(load_plant(bounded_plant), options), n_out=21)
+    stage = float(times[7])  # a stage time (k + gamma) h
+    assert not np.any(np.isclose(np.linspace(0.0, 0.25, 21), stage))
+    for expression in ("1/0", f"1/(t - {stage!r})", "log(t)"):
+        code, out, err = run(["simulate", bounded_plant, "--mode", "open-loop", "--t-end", "0.25", "--out",
+                              tmp_path / "r.nc", "--input", expression, *FAST], capsys)
+        assert code == 2 and out == "", expression
+        assert "--input" in err and "not finite at t =" in err and "ZeroDivisionError" not in err
+    assert not (tmp_path / "r.nc").exists()
+
+
+def test_open_loop_of_an_unbounded_plant_warns_and_records_it(
+    bounded_plant: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Example 1 (open loop not exponentially bounded): a warning with check's reason, and
+    open_loop_bounded = 0 in the results file; a bounded plant: no warning, open_loop_bounded = 1."""
+    code, out, _ = run(["check", EX1, "--json"], capsys)
+    reason = json.loads(out)["open_loop_reason"]
+    code, _, err = run(["simulate", EX1, "--mode", "open-loop", "--t-end", "0.1", "--out", tmp_path / "u.nc", *FAST],
+                       capsys)
+    assert code == 0, err
+    assert "warning" in err and "not exponentially bounded" in err and reason in err
+    assert read_results(tmp_path / "u.nc").attrs["open_loop_bounded"] == 0
+    code, _, err = run(["simulate", bounded_plant, "--mode", "open-loop", "--t-end", "0.1", "--out", tmp_path / "b.nc",
+                        *FAST], capsys)
+    assert code == 0, err
+    assert "not exponentially bounded" not in err
+    assert read_results(tmp_path / "b.nc").attrs["open_loop_bounded"] == 1
+
+
+def test_progress_without_a_terminal_is_one_line_per_stage(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """stderr captured (not a terminal): one line per stage, no carriage returns; --quiet: none."""
+    import backstepping.cli as cli
+
+    monkeypatch.setattr(cli, "_PROGRESS_DELAY", 0.0)
+    code, _, err = run(["design", EX1, "--mu-c", "3", "--n", "20", "--out", tmp_path / "d.nc"], capsys)
+    assert code in (0, 3), err
+    assert "\r" not in err
+    lines = [ln for ln in err.splitlines() if "] design" in ln]
+    assert [ln.split("] ", 1)[1] for ln in lines] == [
+        "design", "design: state feedback: (app:k1), (Ke:fs), (app:k2), gains", "design: open-loop facts",
+        "design: writing", "design: done"]
+    code, _, err = run(["simulate", EX1, "--mode", "state-feedback", "--design", tmp_path / "d.nc", "--t-end", "0.1",
+                        "--out", tmp_path / "r.nc", "--quiet", *FAST], capsys)
+    assert code == 0 and err == ""
+    code, _, err = run(["check", EX1, "--quiet"], capsys)
+    assert code == 0 and err == ""
+
+
+def test_progress_styles() -> None:
+    class Terminal(StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    tty = Terminal()
+    with _Progress("job", fractions=False, stream=tty, delay=0.0) as p:
+        assert p.style == "bar"
+        p.stage("one")
+        time.sleep(0.3)
+    assert "\r" in tty.getvalue() and "job: one" in tty.getvalue()
+    log = StringIO()
+    with _Progress("job", stream=log, delay=0.0) as p:
+        assert p.style == "lines"
+        p(0.5)
+        p.stage("one")
+        p.stage("two")
+    assert "\r" not in log.getvalue()
+    assert [ln.split("] ", 1)[1] for ln in log.getvalue().splitlines()] == ["job", "job: one", "job: two", "job: done"]
+    quiet = StringIO()
+    with _Progress("job", stream=quiet, delay=0.0, style="off") as p:
+        p.stage("one")
+        p(1.0)
+    assert quiet.getvalue() == ""
+    late = StringIO()
+    with _Progress("job", stream=late, delay=10.0) as p:  # quicker than the delay: nothing
+        p.stage("one")
+    assert late.getvalue() == ""
+
+
+def test_every_command_takes_quiet() -> None:
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, __import__("argparse")._SubParsersAction))
+    for name, command in sub.choices.items():
+        assert "--quiet" in command._option_string_actions, name

@@ -588,7 +588,10 @@ def _mode_gains(args: argparse.Namespace, plant: Plant, progress: _Progress) -> 
         from .design.state_feedback import design_state_feedback
 
         progress.stage("designing the state feedback")
-        design = _designed("--mu-c", args.mu_c, args.n, lambda: design_state_feedback(plant, mu_c=args.mu_c, n=args.n))
+        # inverse_hyperbolic as in ``design``: the very design a design file holds (the abscissae of k_x
+        # include the jumps of every row of ^-K(1, .), so the gains differ by O(h^2) without it)
+        design = _designed("--mu-c", args.mu_c, args.n, lambda: design_state_feedback(
+            plant, mu_c=args.mu_c, n=args.n, inverse_hyperbolic=True))
         g.k_w, g.k_x = design.k_w, design.k_x
         g.attrs.update(mu_c=float(args.mu_c), alpha_c=float(design.alpha_c))
         g.verifications.append(design.verification)

@@ -239,3 +239,100 @@ def test_the_grid_samples_alone_lose_the_jumps_of_k_x(tmp_path: Path) -> None:
           f"exact {e_exact[0]:.6f}")
     assert shift > 1e-4
     assert e_exact[0] == e_mem[0]
+
+
+# ------------------------------------------------------------------------------------ MATLAB
+# The README's MATLAB functions gain_at and gain_integral, line by line in numpy (MATLAB's interp1
+# on a matrix interpolates each column; unique sorts): what a MATLAB user computes from the .mat file.
+_G2 = np.array([-1.0, 1.0]) / np.sqrt(3.0)
+
+
+def _mat_interp(a: np.ndarray, V: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """interp1(a, V, p) for V (K x cols): (numel(p) x cols)."""
+    return np.stack([np.interp(p, a, V[:, k]) for k in range(V.shape[1])], axis=1)
+
+
+def matlab_gain_at(d: dict[str, Any], G: str, s: np.ndarray) -> np.ndarray:
+    a = d[f"{G}_abscissa"].ravel()
+    V = d[f"{G}_values"]
+    K, r, c = V.shape
+    v = _mat_interp(a, V.reshape(K, r * c, order="F"), s).reshape(s.size, r, c, order="F")
+    b, side, C = d[f"{G}_term_at"].ravel(), d[f"{G}_term_side"].ravel(), d[f"{G}_term_coefficient"]
+    for k in range(b.size):
+        t = np.zeros(s.size)
+        live = side[k] * (s - b[k]) > 0
+        t[live] = np.abs(s[live] - b[k]) ** -0.5
+        v = v + t[:, None, None] * C[k].reshape(1, r, c)
+    return v
+
+
+def matlab_gain_integral(d: dict[str, Any], G: str, zs: np.ndarray, X: np.ndarray) -> np.ndarray:
+    a = d[f"{G}_abscissa"].ravel()
+    V = d[f"{G}_values"]
+    K, r, c = V.shape
+    br = np.unique(np.concatenate([a, zs]))
+    m, h = (br[:-1] + br[1:]) / 2, np.diff(br) / 2
+    p = (m[:, None] + h[:, None] * _G2[None, :]).ravel(order="F")
+    w = np.concatenate([h, h])
+    Gp = _mat_interp(a, V.reshape(K, r * c, order="F"), p).reshape(p.size, r, c, order="F")
+    Xp = _mat_interp(zs, X, p)
+    I = np.zeros(r)
+    for j in range(c):
+        I = I + Gp[:, :, j].T @ (w * Xp[:, j])
+    b, side, C = d[f"{G}_term_at"].ravel(), d[f"{G}_term_side"].ravel(), d[f"{G}_term_coefficient"]
+    for k in range(b.size):
+        if side[k] < 0:
+            e = np.unique(np.concatenate([[0.0], zs[zs < b[k]], [b[k]]]))
+        else:
+            e = np.unique(np.concatenate([[b[k]], zs[zs > b[k]], [1.0]]))
+        tt = np.sort(np.sqrt(np.abs(e - b[k])))
+        tm, th = (tt[:-1] + tt[1:]) / 2, np.diff(tt) / 2
+        t = (tm[:, None] + th[:, None] * _G2[None, :]).ravel(order="F")
+        Xt = _mat_interp(zs, X, b[k] + side[k] * t**2)
+        I = I + C[k].reshape(r, c) @ (Xt.T @ (2 * np.concatenate([th, th])))
+    return I
+
+
+def sample_state(disc: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A smooth test state on the grids of ``disc``: W (nodes x n_-), X (nodes x n) and the
+    simulator's state vector."""
+    zw, zx = disc.grid_w.nodes, disc.grid_x.nodes
+    W = np.stack([np.cos((i + 1) * np.pi * zw / 2) + 0.3 * zw for i in range(disc.m)], axis=1)
+    X = np.stack([np.sin((j + 1) * np.pi * zx) + 0.1 * j * zx for j in range(disc.n)], axis=1)
+    state = np.zeros(disc.size)
+    for i in range(disc.m):
+        state[disc.w_index(i)] = W[:, i]
+    for j in range(disc.n):
+        state[disc.x_index(j)] = X[:, j]
+    return W, X, state
+
+
+@pytest.mark.parametrize("name", ["2x1-interior-singular", "example2", "observer-interior-singular"])
+def test_the_matlab_file_reproduces_u(name: str, tmp_path: Path, rng: np.random.Generator) -> None:
+    """The .mat file (scipy.io.loadmat) and the README's MATLAB recipe give the feedback integrals
+    int k_w w + int k_x x of the design's gains for a test state to 1e-12 (the simulator's exact
+    product integration on the same P1 state), and L with its singular terms as in memory."""
+    import scipy.io
+
+    from backstepping.design.export import mat_contents
+    from backstepping.results import write_mat
+
+    plant, sf, obs = _designs(name)
+    path = tmp_path / "design.nc"
+    write_design_file(path, sf, obs)
+    write_mat(tmp_path / "design.mat", mat_contents(read_design(path)))
+    d = scipy.io.loadmat(tmp_path / "design.mat")
+    assert int(d["design_layout"][0, 0]) == DESIGN_LAYOUT and str(d["plant"][0]) == "text"
+    disc = discretise(plant, n_w=24, n_x=96)
+    if sf is not None:
+        W, X, state = sample_state(disc)
+        mine = feedback_matrix(disc, k_w=sf.k_w, k_x=sf.k_x) @ state
+        theirs = (matlab_gain_integral(d, "k_w", disc.grid_w.nodes, W)
+                  + matlab_gain_integral(d, "k_x", disc.grid_x.nodes, X))
+        assert np.max(np.abs(theirs - mine)) <= 1e-12 * np.max(np.abs(mine))
+        s = rng.uniform(0.0, 1.0, 1000)
+        _assert_same(sf.k_x(s), matlab_gain_at(d, "k_x", s), "k_x (MATLAB)")
+    if obs is not None:
+        s = rng.uniform(0.0, 1.0, 1000)
+        _assert_same(full_L(obs.gains, s), matlab_gain_at(d, "L", s), "L (MATLAB)")
+        np.testing.assert_array_equal(d["L_1"], obs.gains.L_1)
