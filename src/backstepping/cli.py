@@ -3,7 +3,8 @@
 Commands::
 
     backstepping check PLANT.toml [--json]
-    backstepping design PLANT.toml [--mu-c MU] [--mu-o MU] --out DESIGN.nc [--n N] [--json]
+    backstepping design PLANT.toml [--mu-c MU] [--mu-o MU] --out DESIGN.nc [--n N] [--json] [--format netcdf|mat]
+    backstepping export DESIGN.nc --mat OUT.mat
     backstepping simulate PLANT.toml --mode MODE --t-end T --out RUN.nc
                           [--design DESIGN.nc | --mu-c MU --mu-o MU] [--input EXPR ...]
                           [--plot FIG.png] [--n-w N] [--n-x N] [--dt DT] [--n-out N] [--n N]
@@ -11,6 +12,9 @@ Commands::
 
 MODE is ``open-loop``, ``state-feedback`` (sff1), (sfb2), ``observer`` (obs) or ``compensator``
 (Section V).
+
+Every command takes ``--quiet`` (no progress output; otherwise tqdm bars on a terminal, one line
+per stage elsewhere).
 
 Exit status: 0 done, 2 bad input (the message on stderr says what and where), 3 a design that
 fails its own verification (written all the same, to be inspected), 1 anything else.
@@ -589,7 +593,7 @@ def _mode_gains(args: argparse.Namespace, plant: Plant, progress: _Progress) -> 
 
         progress.stage("designing the state feedback")
         # inverse_hyperbolic as in ``design``: the very design a design file holds (the abscissae of k_x
-        # include the jumps of every row of ^-K(1, .), so the gains differ by O(h^2) without it)
+        # include the jumps of every row of ^-K(1, .): without it they differ, 1.1e-4 in example 2 at N = 40)
         design = _designed("--mu-c", args.mu_c, args.n, lambda: design_state_feedback(
             plant, mu_c=args.mu_c, n=args.n, inverse_hyperbolic=True))
         g.k_w, g.k_x = design.k_w, design.k_x
