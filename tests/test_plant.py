@@ -327,7 +327,7 @@ def test_python_constructor_accepts_callables() -> None:
         ({"theta": ()}, "parabolic.theta"),
         ({"lam": (zf("-2"), zf("-1"))}, "hyperbolic.lambda"),
         ({"lam": (zf("2"), zf("1"))}, "hyperbolic.lambda"),
-        ({"A": MatrixFunction(entries=((zf("z"), zf("1")), (zf("z"), zf("0"))), args=("z",))}, "hyperbolic.A"),
+        ({"Phi": (zf("log(z - 2)"),)}, "parabolic.Phi"),  # any diag(A) is valid (issue 12)
         ({"A": MatrixFunction(entries=((zf("0"),),), args=("z",))}, "hyperbolic.A"),
         ({"F": MatrixFunction(entries=((zf("1/(z - 0.5)"),),), args=("z",))}, "parabolic.F"),
         ({"coupling": {"H3_1": MatrixFunction.constant([[1.0, 2.0]])}}, "coupling.H3_1"),

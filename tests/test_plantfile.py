@@ -109,21 +109,20 @@ BAD: dict[str, Bad] = {
     "a comprehension": Bad(sub("2 + 3/5*sin(2*pi*z)", "[z for z in (1, 2)]"), "parabolic.theta[1]", token="[z for z in (1, 2)]"),
     "syntax error": Bad(sub("2 + 3/5*sin(2*pi*z)", "2 + * 3"), "parabolic.theta[1]", also="syntax error"),
     # -------------------------------------------------------------------------- theta
-    "theta increasing": Bad(sub(THETA, 'theta = ["1", "2"]'), "parabolic.theta", also="strictly decreasing"),
     "theta equal": Bad(sub(THETA, 'theta = ["1", "1"]'), "parabolic.theta", also="strictly decreasing"),
     "theta crossing": Bad(sub(THETA, 'theta = ["1 + z", "1.5"]'), "parabolic.theta", also="strictly decreasing"),
     "theta not positive": Bad(sub(THETA, 'theta = ["2", "z - 0.5"]'), "parabolic.theta", also="positive"),
     "theta zero at an end": Bad(sub(THETA, 'theta = ["2", "z"]'), "parabolic.theta", also="positive"),
     # ------------------------------------------------------------------------- lambda
     "lambda_- not positive": Bad(sub(LAMBDA, 'lambda = ["6 + 2*z", "z - 0.5", "-3.5 - z/2", "-5.75 - 3*z/2"]'), "hyperbolic.lambda", also="positive"),
-    "lambda_- increasing": Bad(sub(LAMBDA, 'lambda = ["4 + z", "6 + 2*z", "-3.5 - z/2", "-5.75 - 3*z/2"]'), "hyperbolic.lambda", also="strictly decreasing"),
     "lambda_- crossing": Bad(sub(LAMBDA, 'lambda = ["4 + 3*z", "5", "-3.5 - z/2", "-5.75 - 3*z/2"]'), "hyperbolic.lambda", also="strictly decreasing"),
     "lambda_+ not negative": Bad(sub(LAMBDA, 'lambda = ["6 + 2*z", "4 + z", "3.5", "-5.75 - 3*z/2"]'), "hyperbolic.lambda", also="negative"),
-    "lambda_+ increasing": Bad(sub(LAMBDA, 'lambda = ["6 + 2*z", "4 + z", "-5.75 - 3*z/2", "-3.5 - z/2"]'), "hyperbolic.lambda", also="strictly decreasing"),
     "lambda zero somewhere": Bad(sub(LAMBDA, 'lambda = ["6 + 2*z", "4 + z", "-3.5 - z/2", "-5.75 + 6*z"]'), "hyperbolic.lambda", also="negative"),
-    # ------------------------------------------------------------------- diagonal of A
-    "A with a_22 != 0": Bad(sub('["-0.3*exp(z/3)", "0", "-1/4 - z/2", "0"]', '["-0.3*exp(z/3)", "0.1*z", "-1/4 - z/2", "0"]'), "hyperbolic.A", also="A[2][2]"),
-    "A with a_11 constant": Bad(sub('A = [["0", "0.3*exp(z/3)"', 'A = [["1", "0.3*exp(z/3)"'), "hyperbolic.A", also="A[1][1]"),
+    # ------------------------------------------------ advection (issue 12); any diag(A) and order are valid
+    "Phi NaN": Bad(sub("Q0 = [1, 1]", 'Q0 = [1, 1]\nPhi = ["0", "log(z - 2)"]'), "parabolic.Phi", also="not finite"),
+    "Phi too short": Bad(sub("Q0 = [1, 1]", 'Q0 = [1, 1]\nPhi = ["z"]'), "parabolic.Phi", also="2 entries"),
+    "lambda changes sign": Bad(sub(LAMBDA, 'lambda = ["6 + 2*z", "4 - 8*z", "-3.5 - z/2", "-5.75 - 3*z/2"]'), "hyperbolic.lambda", also="z = 0.5"),
+    "theta crossing, z named": Bad(sub(THETA, 'theta = ["1 + z", "1.5"]'), "parabolic.theta", also="z = 0.5"),
     # ------------------------------------------------------------------ not finite
     "F infinite at z = 1/2": Bad(sub('"11/5*sin(2*pi*z)"', '"1/(z-0.5)"'), "parabolic.F", also="not finite"),
     "G1_1 NaN everywhere": Bad(sub('["exp(z+1)", "0"]]', '["log(z-2)", "0"]]'), "coupling.G1_1", also="not finite"),
@@ -202,7 +201,7 @@ def test_example_files_are_valid() -> None:
 
 
 def test_unknown_keys_list_the_allowed_ones() -> None:
-    with pytest.raises(PlantFileError, match=r"allowed in \[parabolic\]: F, Q0, theta"):
+    with pytest.raises(PlantFileError, match=r"allowed in \[parabolic\]: F, Phi, Q0, theta"):
         loads_plant(sub("Q0 = [1, 1]", "Q0 = [1, 1]\nq0 = 1")(EXAMPLE1))
     with pytest.raises(PlantFileError, match="known: H1_1, H1_2"):
         loads_plant(sub("H3_1 = [[1, 0], [0, 1]]", "K = [[1]]")(EXAMPLE1))

@@ -188,6 +188,33 @@ def _const(v: float) -> Expression:
     return parse_expression(v, variables=frozenset())
 
 
+def _first_sign_change(col: np.ndarray, z: np.ndarray) -> float:
+    """The first z where ``col`` vanishes or changes sign (linear interpolation between samples)."""
+    zero = np.flatnonzero(col == 0)
+    flips = np.flatnonzero(np.sign(col[:-1]) * np.sign(col[1:]) < 0)
+    if zero.size and (not flips.size or zero[0] <= flips[0]):
+        return float(z[zero[0]])
+    k = int(flips[0])
+    return float(z[k] - col[k] * (z[k + 1] - z[k]) / (col[k + 1] - col[k]))
+
+
+def _refuse_crossing(vals: np.ndarray, z: np.ndarray, *, key: str, what: str,
+                     labels: tuple[int, ...] | None = None) -> None:
+    """Refuse two columns of ``vals`` (samples on ``z``) that are equal or cross somewhere on [0, 1]."""
+    cols = vals.shape[1]
+    labels = labels or tuple(range(1, cols + 1))
+    for a in range(cols):
+        for b in range(a + 1, cols):
+            d = vals[:, a] - vals[:, b]
+            if np.any(d == 0) or (np.any(d > 0) and np.any(d < 0)):
+                at = _first_sign_change(d, z)
+                raise PlantError(
+                    f"{key}[{labels[a]}] and {key}[{labels[b]}] cross (are equal) at z = {at:.6g}: the paper "
+                    f"needs {what} entries (of one sign) strictly decreasing on [0, 1], in some order",
+                    key=key,
+                )
+
+
 @dataclass(frozen=True)
 class FormReport:
     """Whether a structural condition of the paper holds, and which parts of it fail."""
@@ -211,8 +238,13 @@ class Plant:
     Lambda(z) (``lam`` lists the n_- positive speeds first, then the n_+ negative ones);
     ``F``, ``A`` are matrix functions of z; ``Q0`` is the diagonal of Q_0; ``Qplus`` (n_+ x n_-)
     and ``Qminus`` (n_- x n_+) are constant; ``coupling`` maps block names of :data:`BLOCKS` to
-    matrix functions (a block left out is zero); ``w0``, ``x0`` are the initial states.
+    matrix functions (a block left out is zero); ``w0``, ``x0`` are the initial states; ``Phi`` the
+    diagonal of the advection Phi(z) (None: zero).
     The constructor validates the plant and raises :class:`PlantError` naming the offending key.
+    The class of the paper's Section II is accepted as stated (issue 12): any Phi, any diagonal of A,
+    theta and lambda entries in any order (no crossing, no sign change; the entries with lambda > 0
+    are x_-, in the order listed).  The kernels need the paper's form (Phi = 0, a_ii = 0, ordered):
+    :meth:`paper_form_failures`; :mod:`backstepping.plant_transform` maps any plant of the class to it.
     """
 
     theta: tuple[ScalarFunction, ...]
@@ -226,6 +258,8 @@ class Plant:
     coupling: Mapping[str, MatrixFunction] = field(default_factory=dict)
     w0: tuple[ScalarFunction, ...] | None = None
     x0: tuple[ScalarFunction, ...] | None = None
+    #: the diagonal of the advection Phi(z) of (parasys) (None: Phi = 0); see ``plant_transform``
+    Phi: tuple[ScalarFunction, ...] | None = None
     name: str = ""
     source: str | None = field(default=None, compare=False, repr=False)
 
@@ -258,6 +292,36 @@ class Plant:
         """Diagonal of Theta(z): shape ``z.shape + (n_-,)``."""
         z = np.asarray(z, dtype=float)
         return np.stack([np.broadcast_to(f(z=z), z.shape) for f in self.theta], axis=-1)
+
+    def Phi_diagonal(self, z: np.ndarray | float) -> np.ndarray:
+        """Diagonal of Phi(z) (advection of (parasys)): shape ``z.shape + (n_-,)`` (zero without Phi)."""
+        z = np.asarray(z, dtype=float)
+        if self.Phi is None:
+            return np.zeros(z.shape + (self.n_minus,))
+        return np.stack([np.broadcast_to(f(z=z), z.shape) for f in self.Phi], axis=-1)
+
+    def has_advection(self) -> bool:
+        """True where Phi is given and not identically zero."""
+        return self.Phi is not None and bool(np.any(self.Phi_diagonal(_CHECK_POINTS)))
+
+    def paper_form_failures(self) -> tuple[str, ...]:
+        """What keeps the plant from the paper's form (Phi = 0, a_ii = 0, theta decreasing, lambda
+        > 0 decreasing then lambda < 0 decreasing); empty where it is in that form."""
+        fails: list[str] = []
+        if self.has_advection():
+            fails.append("Phi != 0")
+        diag = np.diagonal(self.A.sample(), axis1=-2, axis2=-1)
+        if np.any(diag != 0):
+            fails.append("a_ii != 0 in hyperbolic.A")
+        z = _CHECK_POINTS
+        th = self.Theta(z)
+        if self.n_minus > 1 and np.any(np.diff(th[0]) >= 0):
+            fails.append("parabolic.theta not listed in decreasing order")
+        lam = self.Lambda(z)[0]
+        m = self.n_minus
+        if np.any(lam[:m] <= 0) or np.any(np.diff(lam[:m]) >= 0) or np.any(lam[m:] >= 0) or np.any(np.diff(lam[m:]) >= 0):
+            fails.append("hyperbolic.lambda not listed as lambda > 0 decreasing, then lambda < 0 decreasing")
+        return tuple(fails)
 
     def Lambda(self, z: np.ndarray | float) -> np.ndarray:
         """Diagonal of Lambda(z): shape ``z.shape + (n,)``."""
@@ -340,40 +404,36 @@ class Plant:
         if np.any(th <= 0):
             i = int(np.argwhere(np.any(th <= 0, axis=0))[0, 0])
             raise PlantError(f"parabolic.theta[{i + 1}] is not positive on [0, 1]", key="parabolic.theta")
-        if m > 1 and np.any(np.diff(th, axis=1) >= 0):
-            i = int(np.argwhere(np.any(np.diff(th, axis=1) >= 0, axis=0))[0, 0])
+        _refuse_crossing(th, z, key="parabolic.theta", what="theta")
+        for k in range(lam.shape[1]):
+            col = lam[:, k]
+            if np.any(col == 0) or (np.any(col > 0) and np.any(col < 0)):
+                at = _first_sign_change(col, z)
+                raise PlantError(
+                    f"hyperbolic.lambda[{k + 1}] changes sign or vanishes at z = {at:.6g} (a speed must be "
+                    "positive (x_-) or negative (x_+) on all of [0, 1])",
+                    key="hyperbolic.lambda",
+                )
+        positive = lam[0] > 0
+        if int(np.count_nonzero(positive)) != m:
             raise PlantError(
-                f"parabolic.theta is not strictly decreasing on [0, 1]: theta[{i + 1}] <= theta[{i + 2}] somewhere",
-                key="parabolic.theta",
-            )
-        lm, lp = lam[:, :m], lam[:, m:]
-        if np.any(lm <= 0):
-            raise PlantError("the first n_- entries of hyperbolic.lambda must be positive on [0, 1]", key="hyperbolic.lambda")
-        if m > 1 and np.any(np.diff(lm, axis=1) >= 0):
-            raise PlantError(
-                "the first n_- entries of hyperbolic.lambda must be strictly decreasing on [0, 1]",
+                f"hyperbolic.lambda has {int(np.count_nonzero(positive))} positive entries, n_- = {m} needed "
+                f"(n_- positive speeds for x_-, the other {p} negative for x_+)",
                 key="hyperbolic.lambda",
             )
-        if p and np.any(lp >= 0):
-            raise PlantError("the last n_+ entries of hyperbolic.lambda must be negative on [0, 1]", key="hyperbolic.lambda")
-        if p > 1 and np.any(np.diff(lp, axis=1) >= 0):
-            raise PlantError(
-                "the last n_+ entries of hyperbolic.lambda must be strictly decreasing on [0, 1]",
-                key="hyperbolic.lambda",
-            )
+        _refuse_crossing(lam[:, positive], z, key="hyperbolic.lambda", what="lambda",
+                         labels=tuple(int(k) + 1 for k in np.flatnonzero(positive)))
+        _refuse_crossing(lam[:, ~positive], z, key="hyperbolic.lambda", what="lambda",
+                         labels=tuple(int(k) + 1 for k in np.flatnonzero(~positive)))
         for key, mf in (("parabolic.F", self.F), ("hyperbolic.A", self.A), *((f"coupling.{k}", v) for k, v in self.coupling.items())):
             vals = mf.sample()
             if not np.all(np.isfinite(vals)):
                 raise PlantError(f"{key} is not finite on [0, 1]", key=key)
-        a = self.A.sample()
-        diag = np.diagonal(a, axis1=-2, axis2=-1)
-        if np.any(diag != 0):
-            i = int(np.argwhere(np.any(diag != 0, axis=0))[0, 0])
-            raise PlantError(
-                f"hyperbolic.A[{i + 1}][{i + 1}] is not zero (the paper assumes a_ii = 0; "
-                "remove it by a Hopf-Cole transformation)",
-                key="hyperbolic.A",
-            )
+        if self.Phi is not None:
+            if len(self.Phi) != m:
+                raise PlantError(f"parabolic.Phi has {len(self.Phi)} entries, n_- = {m}", key="parabolic.Phi")
+            if not np.all(np.isfinite(self.Phi_diagonal(z))):
+                raise PlantError("parabolic.Phi is not finite on [0, 1]", key="parabolic.Phi")
         for key, vec in (("parabolic.Q0", self.Q0), ("hyperbolic.Qplus", self.Qplus), ("hyperbolic.Qminus", self.Qminus)):
             if not np.all(np.isfinite(vec)):
                 raise PlantError(f"{key} is not finite", key=key)

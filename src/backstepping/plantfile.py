@@ -22,7 +22,7 @@ __all__ = ["PlantFileError", "load_plant", "loads_plant", "save_plant", "dumps_p
 
 _TOP = {"name", "parabolic", "hyperbolic", "coupling", "initial"}
 _SECTIONS = {
-    "parabolic": {"theta", "F", "Q0"},
+    "parabolic": {"theta", "Phi", "F", "Q0"},
     "hyperbolic": {"lambda", "A", "Qplus", "Qminus"},
     "initial": {"w", "x"},
 }
@@ -151,6 +151,9 @@ def loads_plant(text: str, *, path: str = "<string>") -> Plant:
         if 0 in shape:
             raise r.fail(f"coupling.{bname}", f"is {shape[0]} x {shape[1]} for this plant (n_+ = {p}); leave it out")
         coupling[bname] = r.matrix_function(f"coupling.{bname}", value, shape, spec.args)
+    Phi = None
+    if "Phi" in par:  # the diagonal of the advection Phi(z) (issue 12); left out: Phi = 0
+        Phi = tuple(r.expr(f"parabolic.Phi[{i + 1}]", v, _Z) for i, v in enumerate(r.vector("parabolic.Phi", par["Phi"], m)))
     w0 = x0 = None
     if "w" in init:
         w0 = tuple(r.expr(f"initial.w[{i + 1}]", v, _Z) for i, v in enumerate(r.vector("initial.w", init["w"], m)))
@@ -169,6 +172,7 @@ def loads_plant(text: str, *, path: str = "<string>") -> Plant:
             coupling=coupling,
             w0=w0,
             x0=x0,
+            Phi=Phi,
             name=name,
             source=text,
         )
@@ -213,6 +217,8 @@ def plant_to_dict(plant: Plant) -> dict[str, Any]:
         "F": _raw_matrix(plant.F, "parabolic.F"),
         "Q0": [_num(v) for v in plant.Q0],
     }
+    if plant.Phi is not None:
+        data["parabolic"]["Phi"] = [_raw(f, f"parabolic.Phi[{i + 1}]") for i, f in enumerate(plant.Phi)]
     hyp: dict[str, Any] = {
         "lambda": [_raw(f, f"hyperbolic.lambda[{i + 1}]") for i, f in enumerate(plant.lam)],
         "A": _raw_matrix(plant.A, "hyperbolic.A"),

@@ -179,8 +179,9 @@ class DiscretePlant:
                 b[keep] += fx[j, :-1] if j < m else fx[j, 1:]
         if forcing.g0 is not None:
             g0 = np.asarray(forcing.g0(t), dtype=float).reshape(m)
+            phi0 = p.Phi_diagonal(np.array([0.0]))[0]  # advection Phi w'(0) = Phi (q w(0) + g0)
             for i in range(m):
-                b[self.w_index(i)[0]] += -2.0 * th0[i] / h * g0[i]
+                b[self.w_index(i)[0]] += -2.0 * th0[i] / h * g0[i] + phi0[i] * g0[i]
         if forcing.g1 is not None:
             g1 = np.asarray(forcing.g1(t), dtype=float).reshape(m)
             for i in range(m):
@@ -317,10 +318,19 @@ def discretise(plant: Plant, *, n_w: int, n_x: int) -> DiscretePlant:
     H3 = boundary_x_functional("H3")
     # coupling part (F w + H_1[x])_i at the nodes, as a (Nw+1 x N) operator per component
     reaction: list[sp.csr_matrix] = []
+    phi = plant.Phi_diagonal(zw)  # (Nw+1, m): the advection Phi_i w_i' of (parasys) (issue 12)
     for i in range(m):
         R = _Builder((sw, N))
         for j in range(m):
             R.add(np.arange(sw), widx[j], sp.diags(Fw[:, i, j]))
+        if np.any(phi[:, i]):
+            # Phi_i w_i': central differences inside (O(h^2)); at z = 0 the Robin value
+            # w'(0) = q w(0) + H_2[x]; the row of z = 1 is the flux's (below)
+            k = np.arange(1, sw - 1)
+            R.add(k, widx[i][k + 1], sp.diags(phi[k, i] / (2.0 * hw)))
+            R.add(k, widx[i][k - 1], sp.diags(-phi[k, i] / (2.0 * hw)))
+            R.add(np.array([0]), np.array([w0[i]]), np.array([[phi[0, i] * float(plant.Q0[i])]]))
+            R.add(np.array([0]), np.arange(N), H2[i : i + 1], scale=phi[0, i])
         reaction.append((R.tocsr() + H1w[i]).tocsr())
     for i in range(m):
         rows = widx[i]
@@ -340,12 +350,14 @@ def discretise(plant: Plant, *, n_w: int, n_x: int) -> DiscretePlant:
     flux_f = np.zeros(m)
     for i in range(m):
         c = 0.5 * hw / th[-1, i]
-        fX.add(np.array([i]), np.array([w1[i], widx[i][-2]]), np.array([[1.0 / hw, -1.0 / hw]]))
-        fX.add(np.array([i]), np.arange(N), reaction[i][-1:], scale=-c)
+        # with advection, w'(1) (1 + c Phi_i(1)) = (w_n - w_{n-1})/h + c (w_n' - (F w + H_1[x])_i(1))
+        g = 1.0 / (1.0 + c * phi[-1, i])
+        fX.add(np.array([i]), np.array([w1[i], widx[i][-2]]), np.array([[g / hw, -g / hw]]))
+        fX.add(np.array([i]), np.arange(N), reaction[i][-1:], scale=-c * g)
         # w_n' = d/dt (H_3[x] + g1): written through the hyperbolic unknowns, so that no algebraic
         # unknown is differentiated (which would raise the DAE index and reduce the order)
-        fM.add(np.array([i]), np.arange(N), H3[i : i + 1], scale=c)
-        flux_f[i] = -c
+        fM.add(np.array([i]), np.arange(N), H3[i : i + 1], scale=c * g)
+        flux_f[i] = -c * g
     flux_X, flux_M = fX.tocsr(), fM.tocsr()
 
     # ----------------------------------------------------------- hyperbolic rows
@@ -359,7 +371,7 @@ def discretise(plant: Plant, *, n_w: int, n_x: int) -> DiscretePlant:
         keep = np.ones(sx)
         keep[-1 if j < m else 0] = 0.0  # the inflow node carries its boundary condition
         for l in range(n):
-            if l != j:
+            if l != j or np.any(Ax[:, j, j]):  # a_jj != 0 is allowed (issue 12)
                 Ab.add(rows, xidx[l], sp.diags(keep * Ax[:, j, l]))
         diff_rows = rows[:-1] if j < m else rows[1:]
         Mb.add(diff_rows, diff_rows, sp.identity(sx - 1))
