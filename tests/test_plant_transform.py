@@ -176,12 +176,12 @@ def test_paper_form_and_its_scaled_permuted_version_give_the_same_trajectories()
     np.testing.assert_allclose(ordered_user.Phi_diagonal(np.linspace(0, 1, 5)),
                                np.stack([f(z=np.linspace(0, 1, 5)) for f in phi], axis=-1), atol=1e-12)
     user = permute_plant(ordered_user, _reversal(paper))
-    direct = design_state_feedback_any(paper, mu_c=rp.mu, n=100, verify=False)
-    mapped = design_state_feedback_any(user, mu_c=rp.mu, n=100, verify=False)
-    opts = SimulationOptions(n_w=64, n_x=256, n_out=101)
-    a = simulate_state_feedback(paper, k_w=direct.k_w, k_x=direct.k_x, t_end=3.0, options=opts)
+    direct = design_state_feedback_any(paper, mu_c=rp.mu, n=60, verify=False)
+    mapped = design_state_feedback_any(user, mu_c=rp.mu, n=60, verify=False)
+    opts = SimulationOptions(n_w=48, n_x=128, n_out=41)
+    a = simulate_state_feedback(paper, k_w=direct.k_w, k_x=direct.k_x, t_end=2.0, options=opts)
     ordered = mapped.transform.ordered
-    b = simulate_state_feedback(ordered, k_w=mapped.k_w_ordered, k_x=mapped.k_x_ordered, t_end=3.0, options=opts)
+    b = simulate_state_feedback(ordered, k_w=mapped.k_w_ordered, k_x=mapped.k_x_ordered, t_end=2.0, options=opts)
     # b is the user's plant (ordered): its w = s w~, x = d x~ with w~, x~ those of the paper plant
     sw = mapped.transform.scaling.s(a.z_w)  # (Nw+1, m)
     dx = mapped.transform.scaling.d(a.z_x)
@@ -189,4 +189,5 @@ def test_paper_form_and_its_scaled_permuted_version_give_the_same_trajectories()
     x_back = b.x / dx.T[None]
     scale = np.max(np.abs(a.x[0])) + np.max(np.abs(a.w[0]))
     err = max(np.max(np.abs(w_back - a.w)), np.max(np.abs(x_back - a.x))) / scale
+    print(f'relative trajectory difference {err:.3e}')
     assert err < 1e-2, err

@@ -480,13 +480,16 @@ class Plant:
 
     @property
     def D_minus(self) -> float:
-        """D_- = sum_i integral_0^1 dzeta / lambda_i^- (Section II)."""
-        return float(sum(self.transit_time(k) for k in range(self.n_minus)))
+        """D_- = sum_i integral_0^1 dzeta / lambda_i^- (Section II; the entries with lambda > 0, in any order)."""
+        lam0 = self.Lambda(np.array(0.0))
+        return float(sum(self.transit_time(int(k)) for k in np.flatnonzero(lam0 > 0)))
 
     @property
     def D_plus(self) -> float:
-        """D_+ = integral_0^1 dzeta / |lambda_1^+| (0 where n_+ = 0)."""
-        return self.transit_time(self.n_minus) if self.n_plus else 0.0
+        """D_+ = integral_0^1 dzeta / |lambda_1^+| (0 where n_+ = 0); lambda_1^+ is the largest negative entry."""
+        lam0 = self.Lambda(np.array(0.0))
+        neg = np.flatnonzero(lam0 < 0)
+        return self.transit_time(int(neg[np.argmax(lam0[neg])])) if neg.size else 0.0
 
     @property
     def D(self) -> float:
