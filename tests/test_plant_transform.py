@@ -190,4 +190,4 @@ def test_paper_form_and_its_scaled_permuted_version_give_the_same_trajectories()
     scale = np.max(np.abs(a.x[0])) + np.max(np.abs(a.w[0]))
     err = max(np.max(np.abs(w_back - a.w)), np.max(np.abs(x_back - a.x))) / scale
     print(f'relative trajectory difference {err:.3e}')
-    assert err < 1e-2, err
+    assert err < 1e-3, err  # measured 1.2e-4
