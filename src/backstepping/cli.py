@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import threading
 import time
@@ -772,7 +773,7 @@ def _designed(option: str, mu: float, n_grid: int, run: Callable[[], Any]) -> An
         raise refuse(str(exc) or "overflow") from None
     except ValueError as exc:
         text = str(exc)
-        if any(word in text.lower() for word in ("finite", "nan", "inf")):
+        if re.search(r"\b(finite|nans?|infs?|infinity)\b", text, flags=re.IGNORECASE):
             raise refuse(text) from None
         raise
     except ConvergenceError as exc:
