@@ -294,8 +294,19 @@ def _human_check(path: str, facts: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def load_plant_args(args: argparse.Namespace) -> Plant:
+    """The plant file ``args.plant`` with the ``--set NAME=VALUE`` overrides of its [parameters]."""
+    from .parameters import SetOptionError, parse_set_options
+
+    try:
+        overrides = parse_set_options(getattr(args, "set", None))
+    except SetOptionError as exc:
+        raise UsageError(None, str(exc)) from None
+    return load_plant(args.plant, parameters=overrides)
+
+
 def _check(args: argparse.Namespace, out: TextIO) -> int:
-    plant = load_plant(args.plant)
+    plant = load_plant_args(args)
     with _Progress("check", fractions=False) as progress:
         facts = check_facts(plant, progress=progress)
     if args.json:
@@ -655,7 +666,7 @@ def _simulate(args: argparse.Namespace, out: TextIO) -> int:
     from .cli_robustness import validate_delay_options
 
     validate_delay_options(args)
-    plant = load_plant(args.plant)
+    plant = load_plant_args(args)
     _require_form(args.mode, plant, path=str(args.plant))
     from . import simulate as sim
     from .simulate.loop import time_step
@@ -796,7 +807,7 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
         raise UsageError("--out", f"{target} is a directory")
     if Path(args.plant).resolve() == target.resolve():
         raise UsageError("--out", "would overwrite the plant file")
-    plant = load_plant(args.plant)
+    plant = load_plant_args(args)
     # refuse a plant outside the forms first (before any lengthy work), naming the condition
     if args.mu_c is not None:
         from .design.state_feedback import require_strict_feedback
@@ -1029,6 +1040,10 @@ def build_parser() -> argparse.ArgumentParser:
     for command in sub.choices.values():  # every command: --quiet
         if "--quiet" not in command._option_string_actions:
             command.add_argument("--quiet", action="store_true", help="no progress output on stderr")
+        if "plant" in {a.dest for a in command._actions} and "--set" not in command._option_string_actions:
+            command.add_argument(  # every command that reads a plant file (docs/parameters.md)
+                "--set", action="append", metavar="NAME=VALUE",
+                help="override a value of the plant file's [parameters] (repeatable)")
     return parser
 
 

@@ -130,12 +130,11 @@ def _human(path: str, facts: dict[str, Any], report: Any) -> str:
 
 
 def _robustness(args: argparse.Namespace, out: TextIO) -> int:
-    from .cli import EXIT_OK, _Progress
-    from .plantfile import load_plant
+    from .cli import EXIT_OK, _Progress, load_plant_args
     from .robustness import RobustnessOptions, rightmost_against_delay, robustness_report
 
     _validate(args)
-    plant = load_plant(args.plant)
+    plant = load_plant_args(args)
     options = RobustnessOptions(n_w=args.n_w, n_x=args.n_x, mismatch=args.mismatch)
     figure: bytes | None = None
     with _Progress("robustness", fractions=False) as progress:

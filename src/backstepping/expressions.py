@@ -63,9 +63,10 @@ def _token(node: ast.AST, source: str) -> str:
     return seg if seg is not None else type(node).__name__
 
 
-def _compile(node: ast.AST, source: str, variables: frozenset[str], used: set[str]) -> _Evaluator:
+def _compile(node: ast.AST, source: str, variables: frozenset[str], used: set[str],
+             parameters: Mapping[str, float], bound: set[str]) -> _Evaluator:
     if isinstance(node, ast.Expression):
-        return _compile(node.body, source, variables, used)
+        return _compile(node.body, source, variables, used, parameters, bound)
     if isinstance(node, ast.Constant):
         value = node.value
         if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -85,6 +86,10 @@ def _compile(node: ast.AST, source: str, variables: frozenset[str], used: set[st
         if name in variables:
             used.add(name)
             return lambda env: env[name]
+        if name in parameters:  # a number of the plant file's [parameters], bound now
+            bound.add(name)
+            pv = np.float64(parameters[name])
+            return lambda env: pv
         if name in CONSTANTS:
             c = np.float64(CONSTANTS[name])
             return lambda env: c
@@ -93,8 +98,9 @@ def _compile(node: ast.AST, source: str, variables: frozenset[str], used: set[st
                 f"function {name!r} must be called with one argument", source=source, token=name
             )
         allowed = ", ".join(sorted(variables)) or "none"
+        params = f"; parameters: {', '.join(sorted(parameters))}" if parameters else ""
         raise ExpressionError(
-            f"unknown name {name!r} (variables allowed here: {allowed}; constants: pi, e)",
+            f"unknown name {name!r} (variables allowed here: {allowed}; constants: pi, e{params})",
             source=source,
             token=name,
         )
@@ -106,8 +112,8 @@ def _compile(node: ast.AST, source: str, variables: frozenset[str], used: set[st
                 source=source,
                 token=_token(node, source),
             )
-        left = _compile(node.left, source, variables, used)
-        right = _compile(node.right, source, variables, used)
+        left = _compile(node.left, source, variables, used, parameters, bound)
+        right = _compile(node.right, source, variables, used, parameters, bound)
         return lambda env: op(left(env), right(env))  # type: ignore[return-value]
     if isinstance(node, ast.UnaryOp):
         uop = _UNARY.get(type(node.op))
@@ -117,7 +123,7 @@ def _compile(node: ast.AST, source: str, variables: frozenset[str], used: set[st
                 source=source,
                 token=_token(node, source),
             )
-        operand = _compile(node.operand, source, variables, used)
+        operand = _compile(node.operand, source, variables, used, parameters, bound)
         return lambda env: uop(operand(env))  # type: ignore[return-value]
     if isinstance(node, ast.Call):
         func = node.func
@@ -142,7 +148,7 @@ def _compile(node: ast.AST, source: str, variables: frozenset[str], used: set[st
                 token=_token(node, source),
             )
         f = FUNCTIONS[func.id]
-        arg = _compile(node.args[0], source, variables, used)
+        arg = _compile(node.args[0], source, variables, used, parameters, bound)
         return lambda env: f(arg(env))
     raise ExpressionError(
         f"construct not allowed: {_token(node, source)!r} ({type(node).__name__})",
@@ -164,6 +170,8 @@ class Expression:
     variables: frozenset[str]
     used: frozenset[str]
     _eval: _Evaluator = field(repr=False, compare=False)
+    #: the plant-file parameters the expression uses, with the values bound into it (name, value)
+    parameters: tuple[tuple[str, float], ...] = ()
 
     def __call__(self, **values: np.ndarray | float) -> np.ndarray:
         missing = self.used - values.keys()
@@ -180,9 +188,15 @@ class Expression:
         return not self.used
 
 
-def parse_expression(source: str | int | float, *, variables: frozenset[str] | set[str]) -> Expression:
-    """Parse ``source`` (a number or an expression string) in the given variables."""
+def parse_expression(
+    source: str | int | float, *, variables: frozenset[str] | set[str], parameters: Mapping[str, float] | None = None
+) -> Expression:
+    """Parse ``source`` (a number or an expression string) in the given variables.
+
+    ``parameters``: named numbers (the plant file's ``[parameters]``) the expression may use like a
+    constant; their values are bound at parsing and recorded in :attr:`Expression.parameters`."""
     variables = frozenset(variables)
+    params: Mapping[str, float] = parameters if parameters is not None else {}
     if isinstance(source, bool):
         raise ExpressionError("a boolean is not a number", source=str(source), token=str(source))
     if isinstance(source, (int, float)):
@@ -221,12 +235,14 @@ def parse_expression(source: str | int | float, *, variables: frozenset[str] | s
     except (ValueError, RecursionError, MemoryError) as exc:  # null bytes, absurd nesting
         raise ExpressionError(f"cannot parse expression {text!r}: {exc}", source=source, token=text) from None
     used: set[str] = set()
+    bound: set[str] = set()
     try:
-        ev = _compile(tree, py_text, variables, used)
+        ev = _compile(tree, py_text, variables, used, params, bound)
     except ExpressionError as exc:
         raise ExpressionError(
             spelled(str(exc)), source=source, token=spelled(exc.token) if exc.token is not None else None
         ) from None
     except RecursionError:
         raise ExpressionError(f"expression {text!r} is nested too deeply", source=source, token=text) from None
-    return Expression(source=source, raw=source, variables=variables, used=frozenset(used), _eval=ev)
+    return Expression(source=source, raw=source, variables=variables, used=frozenset(used), _eval=ev,
+                      parameters=tuple((k, float(params[k])) for k in sorted(bound)))

@@ -20,7 +20,7 @@ from .plant import BLOCKS, MatrixFunction, Plant, PlantError
 
 __all__ = ["PlantFileError", "load_plant", "loads_plant", "save_plant", "dumps_plant"]
 
-_TOP = {"name", "parabolic", "hyperbolic", "coupling", "initial"}
+_TOP = {"name", "parameters", "parabolic", "hyperbolic", "coupling", "initial"}
 _SECTIONS = {
     "parabolic": {"theta", "Phi", "F", "Q0"},
     "hyperbolic": {"lambda", "A", "Qplus", "Qminus"},
@@ -39,15 +39,16 @@ class PlantFileError(PlantError):
 
 
 class _Reader:
-    def __init__(self, path: str) -> None:
+    def __init__(self, path: str, parameters: Mapping[str, float] | None = None) -> None:
         self.path = path
+        self.parameters: Mapping[str, float] = parameters or {}
 
     def fail(self, key: str, message: str, token: str | None = None) -> PlantFileError:
         return PlantFileError(message, path=self.path, key=key, token=token)
 
     def expr(self, key: str, value: Any, variables: frozenset[str]) -> Expression:
         try:
-            return parse_expression(value, variables=variables)
+            return parse_expression(value, variables=variables, parameters=self.parameters)
         except ExpressionError as exc:
             tok = f" (offending token: {exc.token!r})" if exc.token else ""
             raise self.fail(key, f"{exc}{tok}", exc.token) from None
@@ -96,8 +97,9 @@ class _Reader:
         return sec
 
 
-def loads_plant(text: str, *, path: str = "<string>") -> Plant:
-    """Parse the text of a plant file."""
+def loads_plant(text: str, *, path: str = "<string>", parameters: Mapping[str, float] | None = None) -> Plant:
+    """Parse the text of a plant file; ``parameters`` overrides values of its ``[parameters]``
+    (``--set NAME=VALUE``; a name the file does not declare is an error)."""
     r = _Reader(path)
     try:
         data = tomllib.loads(text)
@@ -106,6 +108,13 @@ def loads_plant(text: str, *, path: str = "<string>") -> Plant:
     for k in data:
         if k not in _TOP:
             raise r.fail(k, f"unknown key (allowed at top level: {', '.join(sorted(_TOP))})")
+    from .parameters import apply_overrides, read_parameters
+
+    declared = read_parameters(data.get("parameters", {}), fail=r.fail)
+    values = apply_overrides(declared, parameters or {}, fail=r.fail)
+    r = _Reader(path, values)
+    if values != declared:  # the plant's text records the values used (results attribute ``plant``)
+        text = tomli_w.dumps({**data, "parameters": dict(values)})
     name = data.get("name", "")
     if not isinstance(name, str):
         raise r.fail("name", "must be a string")
@@ -183,14 +192,15 @@ def loads_plant(text: str, *, path: str = "<string>") -> Plant:
     return plant
 
 
-def load_plant(path: str | Path) -> Plant:
-    """Load and validate the plant file at ``path``."""
+def load_plant(path: str | Path, *, parameters: Mapping[str, float] | None = None) -> Plant:
+    """Load and validate the plant file at ``path`` (``parameters``: overrides of its
+    ``[parameters]``, as ``--set``)."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise PlantFileError(f"cannot read: {exc.strerror}", path=str(p), key="(file)") from None
-    return loads_plant(text, path=str(p))
+    return loads_plant(text, path=str(p), parameters=parameters)
 
 
 def _raw(f: Any, key: str) -> Any:
@@ -212,6 +222,11 @@ def plant_to_dict(plant: Plant) -> dict[str, Any]:
     data: dict[str, Any] = {}
     if plant.name:
         data["name"] = plant.name
+    from .parameters import used_parameters
+
+    params = used_parameters(plant)
+    if params:
+        data["parameters"] = {k: _num(v) for k, v in params.items()}
     data["parabolic"] = {
         "theta": [_raw(f, f"parabolic.theta[{i + 1}]") for i, f in enumerate(plant.theta)],
         "F": _raw_matrix(plant.F, "parabolic.F"),
