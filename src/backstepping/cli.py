@@ -1026,6 +1026,9 @@ def build_parser() -> argparse.ArgumentParser:
     paper.add_argument("--out", default="paper-results", metavar="DIR", help="output folder (default paper-results/)")
     paper.set_defaults(handler=_paper)
     add_robustness_parser(sub)
+    from .cli_sweep import add_sweep_parser
+
+    add_sweep_parser(sub)
 
     export = sub.add_parser(
         "export",
