@@ -5,7 +5,9 @@ admissible block of (HGmat) present with probability 1/2, full invertible H_3^1 
 pattern), designs the state feedback (strict feedback form) and the observer (strict feedforward
 form) at kernel grid N, and prints, per plant, the design's own spectrum check
 (``design.verification``): the relative error of the rightmost eigenvalues against the target
-spectrum, then the worst error, the failures, the largest plants and the time taken.
+spectrum, then the worst error, the failures, the largest plants and the time taken.  A design
+whose check fails is redone once on 2N (``--refine``, default 1: ``refine=`` of the design
+functions); the grid each design ended on is printed.
 
     python benchmarks/random_plants.py                      # 100 of each kind, N = 200
     python benchmarks/random_plants.py --count 20 --n 100 --kind feedback
@@ -23,7 +25,7 @@ import numpy as np
 from backstepping.random_plants import random_plant
 
 
-def run(kind: str, *, count: int, n: int, seed0: int) -> list[dict]:
+def run(kind: str, *, count: int, n: int, seed0: int, refine: int = 1) -> list[dict]:
     from backstepping.design.observer import design_observer
     from backstepping.design.state_feedback import design_state_feedback
 
@@ -36,11 +38,11 @@ def run(kind: str, *, count: int, n: int, seed0: int) -> list[dict]:
         try:
             # (a non-finite gain raises inside the design: reported below as the exception)
             if kind == "feedback":
-                v = design_state_feedback(rp.plant, mu_c=rp.mu, n=n).verification
+                v = design_state_feedback(rp.plant, mu_c=rp.mu, n=n, refine=refine).verification
             else:
-                v = design_observer(rp.plant, mu_o=rp.mu, n=n).verification
+                v = design_observer(rp.plant, mu_o=rp.mu, n=n, refine=refine).verification
             row.update(error=v.relative_error, passed=v.passed, lead=v.rightmost[0], target=v.target[0],
-                       verify_s=v.seconds)
+                       verify_s=v.seconds, n_used=v.kernel_grid)
         except Exception as exc:  # noqa: BLE001 - a benchmark reports every failure and goes on
             row.update(error=np.inf, passed=False, lead=np.nan, target=np.nan, verify_s=np.nan,
                        exception=f"{type(exc).__name__}: {exc}")
@@ -50,7 +52,7 @@ def run(kind: str, *, count: int, n: int, seed0: int) -> list[dict]:
         lead = row["lead"]
         print(f"{kind:8s} seed {seed:4d}  {row['m']}x{row['p']}  rel. error {row['error']:.2e}  "
               f"{'ok  ' if row['passed'] else 'FAIL'}  lambda_1 {np.real(lead):9.4f} vs {row['target']:9.4f}  "
-              f"design {row['seconds']:5.1f} s (check {row['verify_s']:.2f} s)  {' '.join(row['blocks'])}"
+              f"N {row.get('n_used') or n:4d}  design {row['seconds']:5.1f} s (check {row['verify_s']:.2f} s)  {' '.join(row['blocks'])}"
               + (f"  {row['exception']}" if "exception" in row else ""), flush=True)
     return rows
 
@@ -65,7 +67,8 @@ def report(kind: str, rows: list[dict], n: int) -> None:
           f"{errs[worst]:.2e} (seed {rows[worst]['seed']}, {rows[worst]['m']}x{rows[worst]['p']}); "
           f"median {np.median(errs):.1e}; largest plant {largest['m']}x{largest['p']} "
           f"(error {largest['error']:.1e}); {total:.0f} s in all, {total / len(rows):.1f} s per design, "
-          f"check {np.nanmean([r['verify_s'] for r in rows]):.2f} s per design")
+          f"check {np.nanmean([r['verify_s'] for r in rows]):.2f} s per design; "
+          f"{sum(1 for r in rows if (r.get('n_used') or n) > n)} refined to a finer grid")
     for r in fails:
         print(f"  FAILED: seed {r['seed']} {r['m']}x{r['p']} error {r['error']:.2e} {r.get('exception', '')}")
 
@@ -76,9 +79,10 @@ def main() -> int:
     ap.add_argument("--count", type=int, default=100)
     ap.add_argument("--n", type=int, default=200, help="kernel grid")
     ap.add_argument("--seed", type=int, default=1000, help="first seed")
+    ap.add_argument("--refine", type=int, default=1, help="grid doublings a design may make when its check fails")
     args = ap.parse_args()
     kinds = ("feedback", "feedforward") if args.kind == "both" else (args.kind,)
-    results = {k: run(k, count=args.count, n=args.n, seed0=args.seed) for k in kinds}
+    results = {k: run(k, count=args.count, n=args.n, seed0=args.seed, refine=args.refine) for k in kinds}
     for k, rows in results.items():
         report(k, rows, args.n)
     return 0 if all(r["passed"] for rows in results.values() for r in rows) else 1

@@ -27,6 +27,7 @@ class (hypothesis).
 from __future__ import annotations
 
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -345,14 +346,14 @@ def _unstable_2x0():  # type: ignore[no-untyped-def]
 
 def test_a_wrong_observer_is_flagged_by_its_own_check() -> None:
     plant, mu_o = _unstable_2x0()
-    v = design_observer(plant, mu_o=mu_o, n=80).verification
+    v = design_observer(plant, mu_o=mu_o, n=80, refine=0).verification
     assert not v.passed and v.rightmost[0].real > 0.0, v.summary()
 
 
 @pytest.mark.xfail(strict=True, reason="open (issue 9): the observer of this 2x0 plant gives an unstable error system")
 def test_observer_of_the_unstable_2x0_plant_is_right() -> None:
     plant, mu_o = _unstable_2x0()
-    assert design_observer(plant, mu_o=mu_o, n=80).verification.passed
+    assert design_observer(plant, mu_o=mu_o, n=80, refine=0).verification.passed
 
 
 def test_observer_gains_are_finite_where_a_jump_level_meets_a_singular_point() -> None:
@@ -383,7 +384,7 @@ def test_n_minus_4_observers_verify_or_are_flagged(seed_: int, right: bool) -> N
 
     rp = random_plant(seed_, form="feedforward")
     assert rp.plant.n_minus == 4 and rp.plant.strict_feedforward().holds
-    v = design_observer(rp.plant, mu_o=rp.mu, n=RANDOM_N).verification
+    v = design_observer(rp.plant, mu_o=rp.mu, n=RANDOM_N, refine=0).verification  # this grid, not a refined one
     print(rp.label, v.summary())
     if right:
         assert v.passed, v.summary()
@@ -397,4 +398,18 @@ def test_n_minus_4_observer_with_integral_boundary_couplings_is_right() -> None:
     from backstepping.random_plants import random_plant
 
     rp = random_plant(1031, form="feedforward")
-    assert design_observer(rp.plant, mu_o=rp.mu, n=200).verification.passed
+    assert design_observer(rp.plant, mu_o=rp.mu, n=200, refine=0).verification.passed
+
+
+def test_a_design_that_fails_its_check_is_refined() -> None:
+    """Example 2's observer at N = 12 misses alpha_o by 1.6e-2 (measured); the design redoes itself on
+    N = 24 (4.3e-3: passes) and records the grid it tried first."""
+    plant = load_plant(Path(__file__).resolve().parents[2] / "examples" / "paper-example-2.toml")
+    d = design_observer(plant, mu_o=6.0, n=12, refine=1)
+    v = d.verification
+    assert d.kernels.n == 24 and v.kernel_grid == 24 and v.passed, v.summary()
+    assert len(d.refinements) == 1 and d.refinements[0][0] == 12 and d.refinements[0][1] > v.tolerance
+    assert d.refinements == v.refinements and "refined to N = 24" in v.summary()
+    assert v.as_json()["refinements"] == [[12, d.refinements[0][1]]]
+    once = design_observer(plant, mu_o=6.0, n=12, refine=0)
+    assert once.kernels.n == 12 and not once.verification.passed and once.refinements == ()

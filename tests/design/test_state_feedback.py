@@ -10,7 +10,7 @@ import pytest
 
 from backstepping import Plant
 from backstepping.cli import main
-from backstepping.design.state_feedback import controller_kernels
+from backstepping.design.state_feedback import controller_kernels, design_state_feedback
 from backstepping.kernels.volterra import volterra_apply
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
@@ -91,3 +91,18 @@ def test_simulate_state_feedback_from_a_design_file(tmp_path: Path) -> None:
         assert ds.attrs["mode"] == "state-feedback"
         rate = fit_rate(ds["t"].values, ds["norm"].values, window=(1.0, 2.0))
     assert abs(rate + 5.319286) < 0.01 * 5.319286
+
+
+def test_a_design_that_fails_its_check_is_refined() -> None:
+    """Example 1 at N = 12 misses alpha_c by 8.2e-3 (measured); the design redoes itself on N = 24
+    (1.4e-3: passes), records the grid it tried first, and says so in its one line."""
+    plant = Plant.from_toml(EXAMPLES / "paper-example-1.toml")
+    d = design_state_feedback(plant, mu_c=3.0, n=12, refine=1)
+    v = d.verification
+    assert d.kernels.n == 24 and v.kernel_grid == 24 and v.passed, v.summary()
+    assert len(d.refinements) == 1 and d.refinements[0][0] == 12 and d.refinements[0][1] > v.tolerance
+    assert "refined to N = 24" in v.summary() and v.as_json()["kernel_grid"] == 24
+    once = design_state_feedback(plant, mu_c=3.0, n=12, refine=0)
+    assert once.kernels.n == 12 and not once.verification.passed and once.verification.kernel_grid == 12
+    with pytest.raises(ValueError, match="refine"):
+        design_state_feedback(plant, mu_c=3.0, n=12, refine=-1)

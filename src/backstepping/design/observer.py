@@ -648,6 +648,9 @@ class ObserverDesign:
     #: wall-clock seconds of each stage: kernels (app:k1o), couplings (H-bar), decoupling (Ke:fso),
     #: cascade (app:k2o), gains (obsgain1)/(obsgain2), verification
     stage_seconds: dict[str, float] = field(default_factory=dict, compare=False)
+    #: the kernel grids tried before this one and their verification errors, (N, relative_error):
+    #: a design whose check fails is redone on a grid twice as fine (``refine`` times at most)
+    refinements: tuple[tuple[int, float], ...] = ()
 
     @property
     def plant(self) -> Plant:
@@ -680,12 +683,23 @@ def _lam_minus(plant: Plant, s: np.ndarray) -> np.ndarray:
 _GRADE = 12
 
 
-def design_observer(plant: Plant, *, mu_o: float, n: int = 200, verify: bool = True) -> ObserverDesign:
+def design_observer(plant: Plant, *, mu_o: float, n: int = 200, verify: bool = True, refine: int = 0) -> ObserverDesign:
     """The whole observer of Section IV: (app:k1o), (Ke:fso), (app:k2o), then (obsgain2), (obsgain1).
 
     With ``verify`` the design checks itself: the rightmost eigenvalues of the error system (obse)
     with these gains, on the simulator's discretisation, against the target spectrum of Theorem 2
-    (:func:`~backstepping.design.verification.verify_observer`; ``design.verification``)."""
+    (:func:`~backstepping.design.verification.verify_observer`; ``design.verification``).  Where
+    the check fails, the design is redone on a grid twice as fine, up to ``refine`` times
+    (:func:`~backstepping.design.state_feedback.refined`; the command line uses
+    ``state_feedback.REFINE``)."""
+    from .state_feedback import refined
+
+    return refined(lambda nn: _design_observer(plant, mu_o=mu_o, n=nn, verify=verify), plant=plant, n=n,
+                   verify=verify, refine=refine)
+
+
+def _design_observer(plant: Plant, *, mu_o: float, n: int, verify: bool) -> ObserverDesign:
+    """One observer design on the kernel grid n (:func:`design_observer`)."""
     from ..kernels.cascade import solve_observer_cascade_kernel
     from ..simulate.feedback import GainFunction
     from ..simulate.observer import ObserverGains

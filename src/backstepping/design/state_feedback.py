@@ -9,9 +9,10 @@ the gains of (sff1), (sfb2)) build on the result.
 from __future__ import annotations
 
 import time
-
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 
@@ -407,6 +408,9 @@ class StateFeedbackDesign:
     #: wall-clock seconds of each stage: kernels (app:k1), couplings (G~), decoupling (Ke:fs),
     #: cascade (app:k2), gains (sff1)/(sfb2), verification (``benchmarks/design.py`` prints them)
     stage_seconds: dict[str, float] = field(default_factory=dict, compare=False)
+    #: the kernel grids tried before this one and their verification errors, (N, relative_error):
+    #: a design whose check fails is redone on a grid twice as fine (``refine`` times at most)
+    refinements: tuple[tuple[int, float], ...] = ()
 
     @property
     def plant(self) -> Plant:
@@ -537,15 +541,57 @@ def decoupling_equations(kernels: ControllerKernels, couplings, *, n: int | None
     )
 
 
+#: how often the command line redoes a design whose check fails on a grid twice as fine (the
+#: Python functions do it only when asked: ``refine=``)
+REFINE = 1
+
+
+def refined(design: Callable[[int], Any], *, plant: Plant, n: int, verify: bool, refine: int) -> Any:
+    """Run ``design(n)``; while its verification fails (and ``refine`` allows, and the next grid fits
+    into the memory available: ``resources.py``), run it again on 2 n.  The result records the
+    grids tried before it and their errors (``refinements``)."""
+    import dataclasses
+
+    from ..resources import available_memory, design_memory_bytes
+
+    if refine < 0:
+        raise ValueError(f"refine must be >= 0, got {refine}")
+    out = design(n)
+    tried: list[tuple[int, float]] = []
+    while verify and refine > 0 and out.verification is not None and not out.verification.passed:
+        if design_memory_bytes(n_minus=plant.n_minus, n=plant.n, n_grid=2 * n) > available_memory().bytes:
+            break
+        tried.append((n, float(out.verification.relative_error)))
+        n, refine = 2 * n, refine - 1
+        out = design(n)
+    if out.verification is None:
+        return out
+    v = dataclasses.replace(out.verification, kernel_grid=n, refinements=tuple(tried))
+    return dataclasses.replace(out, verification=v, refinements=tuple(tried))
+
+
 def design_state_feedback(
-    plant: Plant, *, mu_c: float, n: int = 200, inverse_hyperbolic: bool = False, verify: bool = True
+    plant: Plant, *, mu_c: float, n: int = 200, inverse_hyperbolic: bool = False, verify: bool = True,
+    refine: int = 0,
 ) -> StateFeedbackDesign:
     """The whole state feedback of Section III: (app:k1), (Ke:fs), (app:k2), then (sff1), (sfb2).
 
     With ``verify`` the design checks itself: the rightmost eigenvalues of the closed loop with
     these gains, on the simulator's discretisation, against the target spectrum of Theorem 1
     (:func:`~backstepping.design.verification.verify_state_feedback`; ``design.verification``).
-    A failed check is reported there, not raised: the design can be inspected."""
+    Where the check fails, the design is redone on a kernel grid twice as fine, up to ``refine``
+    times (:func:`refined`; ``design.refinements`` lists the grids tried before; the command line
+    uses ``REFINE``).  A check that still fails is reported there, not raised: the design can be
+    inspected."""
+    return refined(lambda nn: _design_state_feedback(plant, mu_c=mu_c, n=nn, inverse_hyperbolic=inverse_hyperbolic,
+                                                     verify=verify),
+                   plant=plant, n=n, verify=verify, refine=refine)
+
+
+def _design_state_feedback(
+    plant: Plant, *, mu_c: float, n: int, inverse_hyperbolic: bool, verify: bool
+) -> StateFeedbackDesign:
+    """One design on the kernel grid n (:func:`design_state_feedback`)."""
     from ..kernels.cascade import solve_cascade_kernel
     from .verification import verify_state_feedback
 

@@ -104,6 +104,10 @@ class SpectrumVerification:
     #: the check's own error estimate: the change of the compared eigenvalues (relative) between
     #: its last two levels of grids
     check_error: float = float("nan")
+    #: the kernel grid N of the design checked, and the grids tried before it with their errors
+    #: (a design whose check fails is redone on 2 N: ``state_feedback.refined``)
+    kernel_grid: int | None = None
+    refinements: tuple[tuple[int, float], ...] = ()
 
     def as_json(self) -> dict[str, Any]:
         """The ``verification`` entry of ``design --json`` (``docs/verification.md``)."""
@@ -119,6 +123,8 @@ class SpectrumVerification:
             "check_error": num(self.check_error),
             "tolerance": float(self.tolerance),
             "passed": bool(self.passed),
+            "kernel_grid": self.kernel_grid,
+            "refinements": [[int(n), num(e)] for n, e in self.refinements],
         }
 
     def summary(self) -> str:
@@ -129,8 +135,13 @@ class SpectrumVerification:
         lead = self.rightmost[0]
         verdict = "passed" if self.passed else "FAILED"
         lead_s = f"{lead.real:.4f}" + (f"{lead.imag:+.3f}j" if abs(lead.imag) > 1e-9 else "")
+        refined = ""
+        if self.refinements:
+            tried = ", ".join(f"{e:.1e} at N = {n}" for n, e in self.refinements)
+            refined = f"; kernel grid refined to N = {self.kernel_grid} after {tried}"
         return (f"verification of the {what} {verdict}: rightmost eigenvalue {lead_s} vs target "
-                f"{self.target[0]:.4f}, relative error {self.relative_error:.1e} (tolerance {self.tolerance:.0e})")
+                f"{self.target[0]:.4f}, relative error {self.relative_error:.1e} (tolerance {self.tolerance:.0e})"
+                + refined)
 
 
 def pencil_eigenvalues_near(M: sp.spmatrix, A: sp.spmatrix, shifts: np.ndarray, *, k: int = 6) -> np.ndarray:
