@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 
 from backstepping.cli import main
-from backstepping.sweep import SweepSpecError, parse_spec, partial_path, read_spec, run_sweep
+from backstepping.sweep import (
+    SweepSpecError,
+    parse_spec,
+    partial_path,
+    read_spec,
+    run_sweep,
+)
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 PAR = EXAMPLES / "paper-example-1-parametrised.toml"
@@ -203,3 +209,17 @@ def test_cli_sweep_in_process_with_plot(tmp_path: Path, capsys: pytest.CaptureFi
 
     ds = xr.open_zarr(out, consolidated=False)
     assert ds.attrs["mu_c"] == 2.0 and "theta1" in ds.dims
+
+
+def test_existing_scheduler(tmp_path: Path) -> None:
+    """--scheduler ADDRESS: the points run on an existing dask.distributed cluster."""
+    import logging
+
+    from distributed import LocalCluster
+
+    spec = parse_spec({"plant": str(PAR), "mu_c": 2.0, "n": 20, "grid": {"theta1": [0.4, 0.5]}})
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0",
+                      silence_logs=logging.ERROR) as cluster:
+        res = run_sweep(spec, out=tmp_path / "s.zarr", scheduler=cluster.scheduler_address)
+    assert res.workers == 1 and res.computed == 2
+    assert all(str(s).startswith("refused: ") for s in res.dataset["status"].values)

@@ -78,7 +78,7 @@ def _sweep(args: argparse.Namespace, out: TextIO) -> int:
         if name in ds:
             v = np.asarray(ds[name].values, dtype=float).ravel()
             verified += f"; {'state feedback' if loop == 'c' else 'observer'} verified at {int(np.nansum(v))} of {total}"
-    where = f"{result.workers} workers" if result.workers else "this process"
+    where = (f"{result.workers} worker{'s' if result.workers != 1 else ''}" if result.workers else "this process")
     out.write(f"swept {total} points ({result.computed} computed now on {where}, {result.skipped} already in the store) "
               f"in {result.seconds:.1f} s: {ok} ok, {refused} refused, {failed} failed{verified}; wrote {target}"
               + (f" and {args.plot}" if args.plot else "") + "\n")

@@ -20,11 +20,23 @@ import re
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
-from .expressions import CONSTANTS, FUNCTIONS, Expression, ExpressionError, parse_expression
+from .expressions import (
+    CONSTANTS,
+    FUNCTIONS,
+    Expression,
+    ExpressionError,
+    parse_expression,
+)
 from .plant import Plant, PlantError
 
-__all__ = ["RESERVED", "read_parameters", "apply_overrides", "used_parameters", "parse_set_options",
-           "SetOptionError"]
+__all__ = [
+    "RESERVED",
+    "SetOptionError",
+    "apply_overrides",
+    "parse_set_options",
+    "read_parameters",
+    "used_parameters",
+]
 
 #: names a parameter cannot take: the variables of the expressions, their constants and functions
 RESERVED: frozenset[str] = frozenset({"z", "zeta", "t"}) | frozenset(CONSTANTS) | frozenset(FUNCTIONS)

@@ -32,9 +32,22 @@ from typing import Any
 import numpy as np
 
 __all__ = [
-    "SweepSpec", "SweepSpecError", "Distribution", "MonteCarlo", "RandomPlants", "SimulationSpec",
-    "RobustnessSpec", "SaveSpec", "read_spec", "parse_spec", "sweep", "SweepRun", "run_sweep",
-    "PointTask", "compute_point", "SCALARS",
+    "SCALARS",
+    "Distribution",
+    "MonteCarlo",
+    "PointTask",
+    "RandomPlants",
+    "RobustnessSpec",
+    "SaveSpec",
+    "SimulationSpec",
+    "SweepRun",
+    "SweepSpec",
+    "SweepSpecError",
+    "compute_point",
+    "parse_spec",
+    "read_spec",
+    "run_sweep",
+    "sweep",
 ]
 
 DISTRIBUTIONS = ("uniform", "normal", "lognormal")
@@ -465,7 +478,7 @@ def _nonfinite(exc: BaseException) -> bool:
 
     if isinstance(exc, (FloatingPointError, OverflowError)):
         return True
-    return isinstance(exc, ValueError) and bool(re.search(r"\b(finite|nans?|infs?|infinity)\b", str(exc), re.I))
+    return isinstance(exc, ValueError) and bool(re.search(r"\b(finite|nans?|infs?|infinity)\b", str(exc), re.IGNORECASE))
 
 
 def _saved(variables: Mapping[str, Any], names: Sequence[str], stride: int) -> dict[str, np.ndarray]:
@@ -499,7 +512,7 @@ def _compute(task: PointTask) -> PointResult:
     from .plantfile import loads_plant
 
     spec = task.spec
-    refused = lambda why: PointResult(index=task.index, status=f"refused: {why}")  # noqa: E731
+    refused = lambda why: PointResult(index=task.index, status=f"refused: {why}")
     values: dict[str, Any] = {}
     mu_c, mu_o = task.mu_c, task.mu_o
     try:
@@ -727,8 +740,6 @@ def _attrs(spec: SweepSpec) -> dict[str, Any]:
 def _tasks(spec: SweepSpec, skip: np.ndarray) -> Iterator[PointTask]:
     axes = spec.axes
     draws = spec.samples()
-    from .parameters import read_parameters
-
     for idx in np.ndindex(*spec.shape):
         if skip[idx]:
             continue
@@ -741,7 +752,6 @@ def _tasks(spec: SweepSpec, skip: np.ndarray) -> Iterator[PointTask]:
         seed = spec.random_plants.seed + s if spec.random_plants is not None and s is not None else None
         yield PointTask(index=tuple(int(i) for i in idx), plant_text=spec.plant_text, plant_path=spec.plant or "<plant>",
                         parameters=params, mu_c=mu_c, mu_o=mu_o, random_seed=seed, spec=spec)
-    del read_parameters
 
 
 def _write_point(g: Any, res: PointResult, run: int) -> None:
@@ -808,10 +818,14 @@ def _client(*, workers: int | None, scheduler: str | None) -> tuple[Any, Any, in
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
-        client = Client(scheduler, timeout="20s")
+        try:
+            client = Client(scheduler, timeout="20s")
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise SweepSpecError(f"--scheduler {scheduler}: cannot connect to a dask.distributed scheduler there "
+                                 f"({exc})") from None
         return client, None, len(client.scheduler_info().get("workers", {}))
     n = workers if workers is not None else (os.cpu_count() or 1)
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=logging.ERROR)
     return Client(cluster), cluster, n
 
@@ -835,6 +849,8 @@ def run_sweep(
     staging = partial_path(target)
     if staging.exists() and not resume:
         raise SweepSpecError(f"{staging} holds an interrupted study: --resume to continue it, or remove it")
+    # an existing cluster is connected to before anything is written (a wrong address writes nothing)
+    connected = _client(workers=None, scheduler=scheduler) if scheduler is not None else None
     try:
         if resume and not staging.exists() and target.suffix == ".zarr" and target.exists():
             g = _open_group(target)
@@ -869,7 +885,8 @@ def run_sweep(
         elif tasks:
             from distributed import as_completed
 
-            client, cluster, n_workers = _client(workers=workers, scheduler=scheduler)
+            client, cluster, n_workers = connected if connected is not None else _client(workers=workers, scheduler=None)
+            connected = None
             try:
                 futures = client.map(compute_point, tasks, pure=False)
                 for fut in as_completed(futures):
@@ -900,6 +917,8 @@ def run_sweep(
         return SweepRun(dataset=ds, computed=len(tasks), skipped=skipped, seconds=time.perf_counter() - started,
                         workers=n_workers, path=None if tmpdir else target)
     finally:
+        if connected is not None:
+            connected[0].close()
         if tmpdir is not None:
             shutil.rmtree(tmpdir, ignore_errors=True)
 
