@@ -254,3 +254,33 @@ def test_cli_simulate_delay_and_check(tmp_path, capsys):
     assert main(["check", str(plant), "--json"]) == 0
     facts = json.loads(capsys.readouterr().out)
     assert facts["delay_robust_possible"] and facts["delay_robust_design"] and facts["reflection_gain"] == pytest.approx(0.2)
+
+
+
+def test_robustness_figure(scalar, tmp_path):
+    """``robustness --plot``'s figure: the rightmost real part of the delayed loop against delta on
+    two grids, drawn from :func:`robustness.rightmost_against_delay`; on the scalar plant the curve
+    is negative below the delay margin (0.3498, ``test_delay_margin_agrees_with_spectrum_and_simulation``)
+    and positive above it, on both grids, and the figure is a PNG."""
+    from types import SimpleNamespace
+
+    from backstepping.cli_robustness import _figure
+
+    plant, d = scalar
+    curves = []
+
+    def curve(*args, **kwargs):  # the figure's own calls, recorded
+        out = R.rightmost_against_delay(*args, **kwargs)
+        curves.append(out)
+        return out
+
+    margin = 0.3498
+    report = SimpleNamespace(delay=SimpleNamespace(margin=margin))
+    args = SimpleNamespace(keep_reflection=0.0, plot=str(tmp_path / "f.png"))
+    png = _figure(plant, d.k_w, d.k_x, report, args, curve, grids=(24, 48), n_delays=7)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert len(curves) == 2
+    # the neutral chains once (grid-independent): -inf without delay, negative with (2 rho_0 < 1)
+    assert np.all(curves[0][2] < 0.0) and np.all(np.isnan(curves[1][2]))
+    for delays, disc, _ in curves:
+        assert np.all(disc[delays < 0.8 * margin] < 0.0) and np.all(disc[delays > 1.3 * margin] > 0.0), disc

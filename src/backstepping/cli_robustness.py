@@ -159,9 +159,10 @@ def _robustness(args: argparse.Namespace, out: TextIO) -> int:
     return EXIT_OK
 
 
-def _figure(plant: Any, k_w: Any, k_x: Any, report: Any, args: argparse.Namespace, curve: Any) -> bytes:
-    """Rightmost real part against delta on two grids (a resolved curve agrees; an unbounded one
-    grows with the grid), the neutral chains' supremum and the margin."""
+def _figure(plant: Any, k_w: Any, k_x: Any, report: Any, args: argparse.Namespace, curve: Any, *,
+            grids: tuple[int, int] = (48, 96), n_delays: int = 13) -> bytes:
+    """Rightmost real part against delta on two hyperbolic grids ``grids`` (a resolved curve agrees;
+    an unbounded one grows with the grid), the neutral chains' supremum and the margin."""
     import io
 
     import matplotlib
@@ -171,11 +172,13 @@ def _figure(plant: Any, k_w: Any, k_x: Any, report: Any, args: argparse.Namespac
 
     margin = report.delay.margin
     top = 3.0 * margin if margin > 0 and math.isfinite(margin) else 0.1
-    delays = np.linspace(0.0, top, 13)
+    delays = np.linspace(0.0, top, n_delays)
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for nx, style in ((48, "--"), (96, "-")):
-        d, disc, neut = curve(plant, k_w=k_w, k_x=k_x, delays=delays, reflection_kept=args.keep_reflection,
-                              n_w=max(8, nx // 4), n_x=nx, n_delay=32)
+    neut = np.full(delays.size, np.nan)
+    for g, (nx, style) in enumerate(zip(grids, ("--", "-"), strict=True)):
+        d, disc, nt = curve(plant, k_w=k_w, k_x=k_x, delays=delays, reflection_kept=args.keep_reflection,
+                            n_w=max(8, nx // 4), n_x=nx, n_delay=32, neutral=g == 0)
+        neut = nt if g == 0 else neut
         ax.plot(d, disc, style, marker="o", ms=3, label=f"rightmost eigenvalue, n_x = {nx}")
     finite = np.isfinite(neut)
     if np.any(finite):

@@ -704,10 +704,12 @@ def mismatch_sensitivity(
 def rightmost_against_delay(
     plant: Plant, *, k_w: GainFunction, k_x: GainFunction, delays: np.ndarray, reflection_kept: float = 0.0,
     n_w: int = 24, n_x: int = 96, n_delay: int = 32, progress: Callable[[float], None] | None = None,
+    neutral: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each delay: (rightmost real part of the discretised loop (dense QZ), the neutral chains'
-    supremum (analytic; +inf with a w'(1) path), delays).  The discrete curve of a loop with an
-    unbounded spectrum grows with the grid (shown by the figure's two grids)."""
+    supremum (analytic; +inf with a w'(1) path; NaN unless ``neutral``: it does not depend on the
+    grid), delays).  The discrete curve of a loop with an unbounded spectrum grows with the grid
+    (shown by the figure's two grids)."""
     from .spectrum import high_frequency_analysis
 
     unbounded = high_frequency_analysis(plant).unbounded
@@ -717,7 +719,9 @@ def rightmost_against_delay(
         pert = ActuatorPerturbation(delay=float(d), reflection_kept=reflection_kept)
         loop = perturbed_loop(plant, k_w=k_w, k_x=k_x, n_w=n_w, n_x=n_x, perturbation=pert, n_delay=n_delay)
         disc[k] = float(_dense_eigenvalues(loop.M, loop.A)[0].real)
-        if unbounded and d > 0:
+        if not neutral:
+            neut[k] = math.nan
+        elif unbounded and d > 0:
             neut[k] = math.inf
         else:
             neut[k] = _loop_neutral(plant, perturbation=pert, nominal=None)
