@@ -215,3 +215,14 @@ def test_composed_coupling_operator_commutes_at_second_order() -> None:
     print("commutation residuals", errs, "order", order)
     assert order > 1.9, errs
     assert errs[-1] < 3e-5  # measured 1.5e-5
+
+
+@pytest.mark.parametrize("example, n", [("paper-example-1.toml", 200), ("paper-example-2.toml", 40)])
+def test_gains_do_not_depend_on_inverse_hyperbolic(example: str, n: int) -> None:
+    """k_x's abscissae come from the jumps of ^-K only: solving K for all n rows (as ``design`` does,
+    to write K_I) gives the very same gains (before: up to 1.1e-4 apart in example 2 at N = 40)."""
+    plant = Plant.from_toml(Path(__file__).resolve().parents[2] / "examples" / example)
+    a = design_state_feedback(plant, mu_c=3.0, n=n, verify=False)
+    b = design_state_feedback(plant, mu_c=3.0, n=n, verify=False, inverse_hyperbolic=True)
+    assert np.array_equal(a.k_x.zeta, b.k_x.zeta)
+    assert np.array_equal(a.k_x.values, b.k_x.values) and np.array_equal(a.k_w.values, b.k_w.values)

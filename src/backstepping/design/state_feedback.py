@@ -685,7 +685,10 @@ def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64):  # ty
     # * at zeta = 1 the limit of the bounded part (its singular term is kept apart).
     K = kernels.K
     h = 1.0 / kernels.n
-    kjumps = np.array(sorted({float(b) for b in K.jumps_at_1() if 0.0 < b < 1.0}))
+    # the jumps of the rows k_x uses (^-K): with inverse_hyperbolic, K has its x_+ rows too, whose
+    # jumps would add abscissae (and change k_x by up to 1e-4 between the two ways of designing)
+    kjumps = np.array(sorted({float(jl.zeta_at_1) for jl in K.jump_lines
+                              if jl.row < m and 0.0 < jl.zeta_at_1 < 1.0}))
     steps = np.union1d(kjumps, breaks[(breaks > 0.0) & (breaks < 1.0)])
     if steps.size:  # the same point from K and from Q (a rounding error apart) is one step
         steps = steps[np.concatenate([[True], np.diff(steps) > 1e-9])]
