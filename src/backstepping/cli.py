@@ -223,21 +223,51 @@ def _form_fact(report: FormReport) -> tuple[bool, list[str]]:
     return bool(report.holds), list(report.failures)
 
 
+def plant_transform_of(plant: Plant) -> Any:
+    """The transform of ``plant`` to the paper's form (issue 12, ``plant_transform.py``), or None
+    where the plant is in that form already (Phi = 0, a_ii = 0, states in the paper's order)."""
+    from .plant_transform import transform_plant
+
+    tr = transform_plant(plant)
+    return None if tr.is_identity else tr
+
+
+def _transform_note(tr: Any) -> str:
+    """What the spectrum of ``check`` is computed on for a plant out of the paper's form."""
+    p = tr.permutation
+    w = ", ".join(f"w_{int(k) + 1}" for k in p.w)
+    x = ", ".join(f"x_{int(k) + 1}" for k in p.x)
+    note = (f"computed on the paper-form plant (docs/methods-transform.md: the same spectrum; its states in the "
+            f"paper's order are {w}; {x} of the plant file)")
+    if tr.dropped:
+        note += (f"; not exact for this plant: the paper-form plant leaves out the w(1) terms of "
+                 f"{', '.join(tr.dropped)} (Phi(1) != 0 with H_3 != 0)")
+    return note + ": "
+
+
 def check_facts(plant: Plant, *, progress: _Progress | None = None) -> dict[str, Any]:
-    """The facts ``check`` reports, as the JSON object of the contract (plus the reasons)."""
+    """The facts ``check`` reports, as the JSON object of the contract (plus the reasons).
+
+    A plant out of the paper's form (Phi != 0, a_ii != 0, states out of order) is judged on its
+    paper-form plant (``plant_transform.py``): the forms (Definition 1, 2, Assumption 3) are stated
+    for it, and its open-loop spectrum is the plant's (the permutation and the scalings are bounded
+    with bounded inverses).  D_-, D_+ are the plant's own (any order)."""
     from .spectrum import open_loop_spectrum
 
-    sf, sf_fail = _form_fact(plant.strict_feedback())
-    ff, ff_fail = _form_fact(plant.strict_feedforward())
-    cf, cf_fail = _form_fact(plant.compensator_form())
+    tr = plant_transform_of(plant)
+    form_plant = plant if tr is None else tr.paper
+    sf, sf_fail = _form_fact(form_plant.strict_feedback())
+    ff, ff_fail = _form_fact(form_plant.strict_feedforward())
+    cf, cf_fail = _form_fact(form_plant.compensator_form())
     if progress is not None:
         progress.stage("transport times")
     d_minus, d_plus = plant.D_minus, plant.D_plus
     if progress is not None:
         progress.stage("open-loop spectrum")
-    spectrum = open_loop_spectrum(plant)
+    spectrum = open_loop_spectrum(form_plant)
     bounded = bool(spectrum.bounded)
     rate = spectrum.growth_rate
+    note = "" if tr is None else _transform_note(tr)
     return {
         "name": plant.name,
         "n_minus": plant.n_minus,
@@ -250,11 +280,11 @@ def check_facts(plant: Plant, *, progress: _Progress | None = None) -> dict[str,
         "D": d_minus + d_plus,
         "open_loop_bounded": bounded,
         "open_loop_growth_rate": float(rate) if bounded and rate is not None else None,
-        "open_loop_reason": str(spectrum.reason),
+        "open_loop_reason": note + str(spectrum.reason),
         "strict_feedback_failures": sf_fail,
         "strict_feedforward_failures": ff_fail,
         "compensator_form_failures": cf_fail,
-        **_delay_robustness_facts(plant, spectrum),
+        **_delay_robustness_facts(form_plant, spectrum),
     }
 
 
@@ -601,21 +631,18 @@ def _mode_gains(args: argparse.Namespace, plant: Plant, progress: _Progress) -> 
     _require_design_memory("--n", plant, n_grid=args.n, loops=int(feedback) + int(observer))
     g = _Gains(attrs={})
     if feedback:
-        from .design.state_feedback import design_state_feedback
-
         progress.stage("designing the state feedback")
-        # inverse_hyperbolic as in ``design``: the very design a design file holds (the abscissae of k_x
-        # include the jumps of every row of ^-K(1, .): without it they differ, 1.1e-4 in example 2 at N = 40)
-        design = _designed("--mu-c", args.mu_c, args.n, lambda: design_state_feedback(
-            plant, mu_c=args.mu_c, n=args.n, inverse_hyperbolic=True))
+        # the very design a design file holds (``_state_feedback_design``: inverse_hyperbolic, and for a plant
+        # out of the paper's form the gains mapped back to the plant file's order and coordinates)
+        tr = plant_transform_of(plant)
+        design = _designed("--mu-c", args.mu_c, args.n, lambda: _state_feedback_design(plant, tr, args))
         g.k_w, g.k_x = design.k_w, design.k_x
         g.attrs.update(mu_c=float(args.mu_c), alpha_c=float(design.alpha_c))
         g.verifications.append(design.verification)
     if observer:
-        from .design.observer import design_observer
-
         progress.stage("designing the observer")
-        obs = _designed("--mu-o", args.mu_o, args.n, lambda: design_observer(plant, mu_o=args.mu_o, n=args.n))
+        tr = plant_transform_of(plant)
+        obs = _designed("--mu-o", args.mu_o, args.n, lambda: _observer_design(plant, tr, args))
         g.observer = obs.gains
         g.attrs.update(mu_o=float(obs.mu_o), alpha_o=float(obs.alpha_o))
         g.verifications.append(obs.verification)
@@ -658,6 +685,63 @@ def _require_form(mode: str, plant: Plant, *, path: str) -> None:
         raise PlantError(f"{path}: --mode {mode}: {exc}", key=exc.key) from None
 
 
+@dataclass(frozen=True)
+class _OrderedInput:
+    """u of the plant file's order as the input of ``tr.ordered``: its component k is u_{minus[k]}."""
+
+    u: Any
+    minus: np.ndarray
+
+    def __call__(self, t: float | np.ndarray) -> np.ndarray:
+        return np.asarray(self.u(t))[self.minus]
+
+
+def _pick(a: Any, rows: np.ndarray, cols: np.ndarray) -> Any:
+    """a[..., rows, :][..., :, cols] (None stays None)."""
+    return None if a is None else np.asarray(a)[..., rows, :][..., :, cols]
+
+
+def _ordered_gains(g: _Gains, tr: Any) -> _Gains:
+    """Gains of the plant file's order (a design file, ``_state_feedback_design``) as gains of
+    ``tr.ordered`` (new entry (i, j) = old (rows[i], cols[j]); a pure relabelling, no scaling)."""
+    from dataclasses import replace
+
+    from .simulate.feedback import GainFunction
+    from .simulate.observer import ObserverGains
+
+    p = tr.permutation
+
+    def gain(k: Any, rows: np.ndarray, cols: np.ndarray) -> Any:
+        return GainFunction(zeta=k.zeta, values=_pick(k.values, rows, cols), singular=_pick(k.singular, rows, cols),
+                            singular_points=tuple((b, _pick(c, rows, cols)) for b, c in k.singular_points))
+
+    out = replace(g)
+    if g.k_w is not None:
+        out.k_w, out.k_x = gain(g.k_w, p.minus, p.w), gain(g.k_x, p.minus, p.x)
+    if g.observer is not None:
+        o = g.observer
+        out.observer = ObserverGains(
+            L_w=gain(o.L_w, p.w, p.minus), L_0=_pick(o.L_0, p.w, p.minus), L_1=_pick(o.L_1, p.w, p.minus),
+            L=gain(o.L, p.x, p.minus), L_singular=_pick(o.L_singular, p.x, p.minus),
+            L_singular_points=tuple((b, _pick(c, p.x, p.minus)) for b, c in o.L_singular_points))
+    return out
+
+
+def _user_order_result(result: Any, tr: Any) -> Any:
+    """A simulation of ``tr.ordered`` in the plant file's order: the rows of w, w_hat (by theta), of
+    x, x_hat (by lambda) and of u, y (the plant file's x_-: its entries with lambda > 0 as listed)."""
+    from dataclasses import replace
+
+    p = tr.permutation
+    iw, ix, im = np.argsort(p.w), np.argsort(p.x), np.argsort(p.minus)
+
+    def rows(a: Any, idx: np.ndarray) -> Any:
+        return None if a is None else np.asarray(a)[:, idx]
+
+    return replace(result, w=rows(result.w, iw), x=rows(result.x, ix), u=rows(result.u, im), y=rows(result.y, im),
+                   w_hat=rows(result.w_hat, iw), x_hat=rows(result.x_hat, ix))
+
+
 def _simulate(args: argparse.Namespace, out: TextIO) -> int:
     if args.mode not in MODES:  # pragma: no cover - argparse enforces the choices
         raise UsageError("--mode", f"unknown mode {args.mode!r}")
@@ -666,18 +750,25 @@ def _simulate(args: argparse.Namespace, out: TextIO) -> int:
     from .cli_robustness import validate_delay_options
 
     validate_delay_options(args)
-    plant = load_plant_args(args)
-    _require_form(args.mode, plant, path=str(args.plant))
+    user_plant = load_plant_args(args)
+    # a plant out of the paper's form (issue 12): its forms are those of its paper-form plant; the
+    # simulator runs the plant itself with its states relabelled to the paper's order (tr.ordered: Phi
+    # and a_ii kept, x_- first), and the results are put back into the plant file's order
+    tr = plant_transform_of(user_plant)
+    _require_form(args.mode, user_plant if tr is None else tr.paper, path=str(args.plant))
+    plant = user_plant if tr is None else tr.ordered
     from . import simulate as sim
     from .simulate.loop import time_step
 
     options = _simulation_options(args)
     u = parse_inputs(args.input, n_minus=plant.n_minus, t_end=args.t_end, dt=time_step(plant, options),
                      n_out=options.n_out)
+    if tr is not None:
+        u = _OrderedInput(u, tr.permutation.minus)  # type: ignore[assignment]
     if args.mode in ("open-loop", "observer"):  # the plant runs open loop (u from --input)
         from .spectrum import high_frequency_analysis
 
-        hf = high_frequency_analysis(plant)
+        hf = high_frequency_analysis(plant if tr is None else tr.paper)
         if hf.unbounded:
             sys.stderr.write(
                 f"{PROG}: warning: {args.plant}: the open loop is not exponentially bounded: {hf.reason}; a "
@@ -686,7 +777,9 @@ def _simulate(args: argparse.Namespace, out: TextIO) -> int:
             )
     started = time.perf_counter()
     with _Progress(f"simulate ({args.mode})") as progress:
-        g = _mode_gains(args, plant, progress)
+        g = _mode_gains(args, user_plant, progress)
+        if tr is not None:
+            g = _ordered_gains(g, tr)
         if args.delay is not None or args.keep_reflection is not None:
             from .cli_robustness import simulate_perturbed
 
@@ -707,9 +800,11 @@ def _simulate(args: argparse.Namespace, out: TextIO) -> int:
             result = sim.simulate_open_loop(plant, t_end=args.t_end, u=u, options=options, progress=progress)
         progress(1.0)
         _check_finite(result)
+        if tr is not None:
+            result = _user_order_result(result, tr)
         progress.stage("writing")
         plot = Path(args.plot) if args.plot is not None else None
-        _write_run(result, plant=plant, out=Path(args.out), plot=plot, attrs=g.attrs)
+        _write_run(result, plant=user_plant, out=Path(args.out), plot=plot, attrs=g.attrs)
     elapsed = time.perf_counter() - started
     norm = np.asarray(result.norm, dtype=float)
     written = f"{args.out}" + (f" and {args.plot}" if args.plot is not None else "")
@@ -794,6 +889,47 @@ def _designed(option: str, mu: float, n_grid: int, run: Callable[[], Any]) -> An
         ) from None
 
 
+#: the attribute ``plant_transform`` (not ``coordinates``: a CF name netCDF readers decode) of a design file of a plant out of the paper's form (issue 12)
+TRANSFORMED_COORDINATES = (
+    "paper form (transformed): see docs/methods-transform.md; the kernels are those of the paper-form plant "
+    "(states in the paper's order, Phi and a_ii scaled away); the gains k_w, k_x, L_w, L_0, L_1, L act on the "
+    "plant file's w, x in its order"
+)
+
+
+def _state_feedback_design(plant: Plant, tr: Any, args: argparse.Namespace) -> Any:
+    """The state feedback of ``design`` and ``simulate --mu-c``: on the plant itself, or (``tr`` not
+    None) on its paper-form plant with k_w, k_x mapped back to the plant file's order and coordinates
+    and the verification on the plant (``design_state_feedback_any``)."""
+    from .design.state_feedback import design_state_feedback
+
+    # inverse_hyperbolic: the abscissae of k_x include the jumps of every row of ^-K(1, .) (the very
+    # design a design file holds and simulate --mu-c runs)
+    if tr is None:
+        return design_state_feedback(plant, mu_c=args.mu_c, n=args.n, inverse_hyperbolic=True)
+    from dataclasses import replace
+
+    from .plant_transform import design_state_feedback_any
+
+    d = design_state_feedback_any(plant, mu_c=args.mu_c, n=args.n, inverse_hyperbolic=True)
+    # the kernels stay those of the paper-form plant; the gains and the verification are the user's
+    return replace(d.design, k_w=d.k_w, k_x=d.k_x, verification=d.verification)
+
+
+def _observer_design(plant: Plant, tr: Any, args: argparse.Namespace) -> Any:
+    """The observer of ``design`` and ``simulate --mu-o`` (as :func:`_state_feedback_design`)."""
+    from .design.observer import design_observer
+
+    if tr is None:
+        return design_observer(plant, mu_o=args.mu_o, n=args.n)
+    from dataclasses import replace
+
+    from .plant_transform import design_observer_any
+
+    d = design_observer_any(plant, mu_o=args.mu_o, n=args.n)
+    return replace(d.design, gains=d.gains, verification=d.verification)
+
+
 def _design(args: argparse.Namespace, out: TextIO) -> int:
     if args.mu_c is None and args.mu_o is None:
         raise UsageError("--mu-c/--mu-o", "give --mu-c MU (the state feedback), --mu-o MU (the observer) or both")
@@ -808,15 +944,23 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
     if Path(args.plant).resolve() == target.resolve():
         raise UsageError("--out", "would overwrite the plant file")
     plant = load_plant_args(args)
+    # a plant out of the paper's form is designed on its paper-form plant (issue 12): the forms are
+    # those of that plant, the gains written are mapped back to the plant file's order and coordinates
+    tr = plant_transform_of(plant)
+    form_plant = plant if tr is None else tr.paper
     # refuse a plant outside the forms first (before any lengthy work), naming the condition
     if args.mu_c is not None:
         from .design.state_feedback import require_strict_feedback
 
-        require_strict_feedback(plant)
+        require_strict_feedback(form_plant)
+        if tr is not None:
+            tr.require_designable(loop="controller")
     if args.mu_o is not None:
         from .design.observer import require_strict_feedforward
 
-        require_strict_feedforward(plant)
+        require_strict_feedforward(form_plant)
+        if tr is not None:
+            tr.require_designable(loop="observer")
     _require_design_memory("--n", plant, n_grid=args.n, loops=(args.mu_c is not None) + (args.mu_o is not None))
     from .results import plant_text, write_design
 
@@ -830,11 +974,9 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
     with _Progress("design", fractions=False) as progress:
         if args.mu_c is not None:
             from .design.export import state_feedback_gains, state_feedback_variables
-            from .design.state_feedback import design_state_feedback
 
             progress.stage("state feedback: (app:k1), (Ke:fs), (app:k2), gains")
-            design = _designed("--mu-c", args.mu_c, args.n, lambda: design_state_feedback(
-                plant, mu_c=args.mu_c, n=args.n, inverse_hyperbolic=True))
+            design = _designed("--mu-c", args.mu_c, args.n, lambda: _state_feedback_design(plant, tr, args))
             kernels = design.kernels
             variables.update(state_feedback_variables(design))
             gains.update(state_feedback_gains(design))
@@ -847,10 +989,9 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
             )
         if args.mu_o is not None:
             from .design.export import observer_gains, observer_variables
-            from .design.observer import design_observer
 
             progress.stage("observer: (app:k1o), (Ke:fso), (app:k2o), gains")
-            obs = _designed("--mu-o", args.mu_o, args.n, lambda: design_observer(plant, mu_o=args.mu_o, n=args.n))
+            obs = _designed("--mu-o", args.mu_o, args.n, lambda: _observer_design(plant, tr, args))
             variables.update(observer_variables(obs))
             gains.update(observer_gains(obs.gains))  # type: ignore[arg-type]
             z = np.asarray(obs.kernels.grid, dtype=float)
@@ -868,6 +1009,8 @@ def _design(args: argparse.Namespace, out: TextIO) -> int:
         progress.stage("writing")
         attrs.update({k: v for k, v in facts_design.items() if v is not None})
         attrs["plant"] = plant_text(plant)
+        if tr is not None:
+            attrs["plant_transform"] = TRANSFORMED_COORDINATES
         assert grid is not None
         if args.format == "mat":
             from .design.export import mat_contents

@@ -129,12 +129,36 @@ def _human(path: str, facts: dict[str, Any], report: Any) -> str:
     return "\n".join(lines)
 
 
+#: the plant-file key of each reason ``Plant.paper_form_failures`` gives
+_FAILURE_KEYS = (("Phi", "parabolic.Phi"), ("hyperbolic.A", "hyperbolic.A"), ("theta", "parabolic.theta"),
+                 ("lambda", "hyperbolic.lambda"))
+
+
+def _refuse_out_of_paper_form(args: argparse.Namespace, plant: Any) -> None:
+    """robustness perturbs the plant's own coefficients and discretises it as the paper states it
+    (Phi = 0, a_ii = 0, states in the paper's order): a plant out of that form (issue 12) is refused,
+    naming the key, rather than analysed in the wrong coordinates."""
+    from .plant import PlantError
+
+    fails = plant.paper_form_failures()
+    if not fails:
+        return
+    key = next((k for word, k in _FAILURE_KEYS if any(word in f for f in fails)), "parabolic.Phi")
+    raise PlantError(
+        f"{args.plant}: {key}: robustness needs a plant in the paper's form (Phi = 0, a_ii = 0, theta decreasing, "
+        f"lambda > 0 decreasing then lambda < 0 decreasing); this plant has: {'; '.join(fails)}. check, design and "
+        "simulate transform such a plant (docs/methods-transform.md); robustness does not yet",
+        key=key,
+    )
+
+
 def _robustness(args: argparse.Namespace, out: TextIO) -> int:
     from .cli import EXIT_OK, _Progress, load_plant_args
     from .robustness import RobustnessOptions, rightmost_against_delay, robustness_report
 
     _validate(args)
     plant = load_plant_args(args)
+    _refuse_out_of_paper_form(args, plant)
     options = RobustnessOptions(n_w=args.n_w, n_x=args.n_x, mismatch=args.mismatch)
     figure: bytes | None = None
     with _Progress("robustness", fractions=False) as progress:

@@ -584,15 +584,18 @@ class TransformedObserver:
         return float(self.design.mu_o)
 
 
-def design_state_feedback_any(plant: Plant, *, mu_c: float, n: int = 200, verify: bool = True) -> TransformedStateFeedback:
+def design_state_feedback_any(plant: Plant, *, mu_c: float, n: int = 200, verify: bool = True,
+                              inverse_hyperbolic: bool = False) -> TransformedStateFeedback:
     """Transform, design (Section III) on the paper-form plant, map k_w, k_x back; with ``verify``
-    the closed-loop spectrum is checked on the user's plant (ordered), against the target of Theorem 1."""
+    the closed-loop spectrum is checked on the user's plant (ordered), against the target of Theorem 1.
+    ``inverse_hyperbolic``: passed to ``design_state_feedback`` (the CLI's design, as in ``design``)."""
     from .design.state_feedback import design_state_feedback
     from .design.verification import verify_state_feedback
 
     tr = transform_plant(plant)
     tr.require_designable(loop="controller")
-    design = design_state_feedback(tr.paper, mu_c=mu_c, n=n, verify=verify and tr.is_identity)
+    design = design_state_feedback(tr.paper, mu_c=mu_c, n=n, verify=verify and tr.is_identity,
+                                   inverse_hyperbolic=inverse_hyperbolic)
     kw_o, kx_o = map_feedback_gains(tr, k_w=design.k_w, k_x=design.k_x, order="ordered")
     kw_u, kx_u = map_feedback_gains(tr, k_w=design.k_w, k_x=design.k_x, order="user")
     ver = design.verification
