@@ -2,6 +2,7 @@
 
     python benchmarks/sweep.py --random 1000 --workers 1,2 --n 30     # kernels + gains of random plants
     python benchmarks/sweep.py --monte-carlo 200 --workers 2 --n 30    # three uncertain coefficients of example 1
+    python benchmarks/sweep.py --monte-carlo 200 --workers 2 --out mc.zarr [--resume]   # kept, resumable
 
 ``--random COUNT``: COUNT random plants (``backstepping.random_plants``, strict feedback form, n_- <= 2,
 n_+ <= 2, each with its own drawn mu_c), their state feedback designed without the spectrum check
@@ -45,7 +46,7 @@ def random_study(count: int, workers: list[int], n: int) -> None:
               f"store {size / 1e6:.1f} MB; speed-up against {workers[0]} worker(s): {first / wall:.2f}", flush=True)
 
 
-def monte_carlo(samples: int, workers: int, n: int) -> None:
+def monte_carlo(samples: int, workers: int, n: int, out: Path | None, resume: bool) -> None:
     spec = parse_spec({
         "plant": str(ROOT / "examples" / "paper-example-1-parametrised.toml"), "mu_c": 2.0, "n": n,
         "monte_carlo": {"samples": samples, "seed": 2026, "theta1": {"uniform": [1.8, 2.2]},
@@ -53,8 +54,11 @@ def monte_carlo(samples: int, workers: int, n: int) -> None:
     })
     with tempfile.TemporaryDirectory() as tmp:
         started = time.perf_counter()
-        ds = run_sweep(spec, out=Path(tmp) / "mc.zarr", workers=workers).dataset
+        res = run_sweep(spec, out=out or Path(tmp) / "mc.zarr", workers=workers, resume=resume)
+        ds = res.dataset
         wall = time.perf_counter() - started
+    if res.skipped:
+        print(f"(resumed: {res.skipped} points were in the store, {res.computed} computed now)")
     status = ds["status"].values.astype(str)
     passed = ds["verification_c_passed"].values
     err = ds["verification_c_relative_error"].values
@@ -72,12 +76,14 @@ def main() -> None:
     ap.add_argument("--monte-carlo", type=int, default=0, metavar="SAMPLES")
     ap.add_argument("--workers", default="1,2", help="worker counts, comma-separated (default 1,2)")
     ap.add_argument("--n", type=int, default=30)
+    ap.add_argument("--out", type=Path, help="the Monte Carlo's store (default: a temporary one)")
+    ap.add_argument("--resume", action="store_true", help="continue the Monte Carlo in --out")
     args = ap.parse_args()
     workers = [int(w) for w in args.workers.split(",")]
     if args.random:
         random_study(args.random, workers, args.n)
     if args.monte_carlo:
-        monte_carlo(args.monte_carlo, workers[-1], args.n)
+        monte_carlo(args.monte_carlo, workers[-1], args.n, args.out, args.resume)
 
 
 if __name__ == "__main__":
