@@ -223,3 +223,19 @@ def test_existing_scheduler(tmp_path: Path) -> None:
         res = run_sweep(spec, out=tmp_path / "s.zarr", scheduler=cluster.scheduler_address)
     assert res.workers == 1 and res.computed == 2
     assert all(str(s).startswith("refused: ") for s in res.dataset["status"].values)
+
+
+def test_a_plant_out_of_the_paper_form_is_refused_per_point(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """examples/advection.toml (Phi != 0, a_ii != 0, states out of order): each point is recorded as
+    refused with the reason (the study does not transform plants), the command ends with status 0."""
+    plant = Path(__file__).resolve().parents[1] / "examples" / "advection.toml"
+    spec = tmp_path / "s.toml"
+    spec.write_text(f'plant = "{plant}"\nmu_c = [0.0, 1.0]\nn = 20\nverify = false\n')
+    out = tmp_path / "o.nc"
+    assert main(["sweep", str(spec), "--out", str(out), "--workers", "0", "--quiet"]) == 0
+    assert "0 ok, 2 refused, 0 failed" in capsys.readouterr().out
+    import xarray as xr
+
+    with xr.open_dataset(out) as ds:
+        assert all(str(v).startswith("refused: the plant is not in the paper's form (Phi != 0")
+                   for v in ds["status"].values), ds["status"].values

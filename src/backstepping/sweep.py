@@ -533,6 +533,11 @@ def _compute(task: PointTask) -> PointResult:
         else:
             assert task.plant_text is not None
             plant = loads_plant(task.plant_text, path=task.plant_path, parameters=task.parameters)
+        off = plant.paper_form_failures()
+        if off:  # Phi, a_ii, states out of order: designed by `design` through plant_transform, not here yet
+            return refused(f"the plant is not in the paper's form ({'; '.join(off)}); a study designs "
+                           f"paper-form plants only (`backstepping design` transforms such a plant: "
+                           f"docs/methods-transform.md)")
         if mu_c is not None:
             from .design.state_feedback import require_strict_feedback
 
