@@ -773,6 +773,7 @@ def test_a_perturbed_gain_fails_the_verification_with_exit_3(
     v = facts["verification"]["controller"]
     assert v["passed"] is False and v["relative_error"] > 0.05 and facts["verification"]["observer"] is None
     assert "state feedback failed its verification" in err and "Traceback" not in err
+    assert "--n 80" in err  # the finer grid to try
     # simulate --mu-c designs in memory: the run is written too, and the status is 3
     run_file = tmp_path / "run.nc"
     code, out, err = run(["simulate", EX1, "--mode", "state-feedback", "--mu-c", "3", "--n", "40", "--t-end", "0.2",

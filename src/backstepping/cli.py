@@ -831,9 +831,12 @@ def _verification_status(verifications: Sequence[Any], *, written: str) -> int:
     for v in failed:
         what = {"controller": "the state feedback", "observer": "the observer"}[v.loop]
         lead = f"{v.rightmost[0].real:.6g}{v.rightmost[0].imag:+.3g}j" if v.rightmost.size else "none found"
+        finer = (f"; a design on a finer kernel grid may pass (--n {2 * v.kernel_grid}: a right design's error "
+                 f"falls with N, a wrong or ill-conditioned one's does not, docs/verification.md)"
+                 if getattr(v, "kernel_grid", None) else "")
         _error(f"{what} failed its verification: rightmost eigenvalue {lead} against the target {v.target[0]:.6g} "
                f"(relative error {v.relative_error:.2e} > tolerance {v.tolerance:.0e}); {written} was written "
-               f"for inspection", sys.stderr)
+               f"for inspection{finer}", sys.stderr)
     return EXIT_VERIFICATION if failed else EXIT_OK
 
 
