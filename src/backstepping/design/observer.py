@@ -648,9 +648,12 @@ class ObserverDesign:
     #: wall-clock seconds of each stage: kernels (app:k1o), couplings (H-bar), decoupling (Ke:fso),
     #: cascade (app:k2o), gains (obsgain1)/(obsgain2), verification
     stage_seconds: dict[str, float] = field(default_factory=dict, compare=False)
-    #: the kernel grids tried before this one and their verification errors, (N, relative_error):
-    #: a design whose check fails is redone on a grid twice as fine (``refine`` times at most)
-    refinements: tuple[tuple[int, float], ...] = ()
+
+    @property
+    def refinements(self) -> tuple[tuple[int, float], ...]:
+        """The kernel grids tried before this one and their verification errors, (N, relative_error)
+        (a design whose check fails is redone on a grid twice as fine, ``refine`` times at most)."""
+        return self.verification.refinements if self.verification is not None else ()  # type: ignore[attr-defined]
 
     @property
     def plant(self) -> Plant:

@@ -406,11 +406,14 @@ class StateFeedbackDesign:
     k_x: object  # GainFunction
     verification: object = None  # SpectrumVerification of the closed loop (None: not verified)
     #: wall-clock seconds of each stage: kernels (app:k1), couplings (G~), decoupling (Ke:fs),
-    #: cascade (app:k2), gains (sff1)/(sfb2), verification (``benchmarks/design.py`` prints them)
+    #: cascade (app:k2), gains (sff1)/(sfb2), verification (``benchmarks/profile_design.py`` prints them)
     stage_seconds: dict[str, float] = field(default_factory=dict, compare=False)
-    #: the kernel grids tried before this one and their verification errors, (N, relative_error):
-    #: a design whose check fails is redone on a grid twice as fine (``refine`` times at most)
-    refinements: tuple[tuple[int, float], ...] = ()
+
+    @property
+    def refinements(self) -> tuple[tuple[int, float], ...]:
+        """The kernel grids tried before this one and their verification errors, (N, relative_error)
+        (a design whose check fails is redone on a grid twice as fine, ``refine`` times at most)."""
+        return self.verification.refinements if self.verification is not None else ()  # type: ignore[attr-defined]
 
     @property
     def plant(self) -> Plant:
@@ -567,7 +570,7 @@ def refined(design: Callable[[int], Any], *, plant: Plant, n: int, verify: bool,
     if out.verification is None:
         return out
     v = dataclasses.replace(out.verification, kernel_grid=n, refinements=tuple(tried))
-    return dataclasses.replace(out, verification=v, refinements=tuple(tried))
+    return dataclasses.replace(out, verification=v)
 
 
 def design_state_feedback(
