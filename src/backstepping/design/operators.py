@@ -104,13 +104,13 @@ def trapezoid_compose(A: np.ndarray, B: np.ndarray, *, lower: str, upper: str,
     Bm = B * (k[:, None] >= k[None, :])[:, :, None, None] if lower == "zeta" else B
     C = h * _matmul_blocks(Am, Bm)
     if lower == "0":  # end point s = 0
-        C -= 0.5 * h * np.einsum("kij,ljm->klim", A[:, 0], B[0])
+        C -= 0.5 * h * np.einsum("kij,ljm->klim", A[:, 0], B[0], optimize=True)
     else:  # end point s = zeta_l
-        C -= 0.5 * h * np.einsum("klij,ljm->klim", A, B[k, k])
+        C -= 0.5 * h * np.einsum("klij,ljm->klim", A, B[k, k], optimize=True)
     if upper == "z":  # end point s = z_k
-        C -= 0.5 * h * np.einsum("kij,kljm->klim", A[k, k], B)
+        C -= 0.5 * h * np.einsum("kij,kljm->klim", A[k, k], B, optimize=True)
     else:  # end point s = 1
-        C -= 0.5 * h * np.einsum("kij,ljm->klim", A[:, -1], B[-1])
+        C -= 0.5 * h * np.einsum("kij,ljm->klim", A[:, -1], B[-1], optimize=True)
     for jp in jumps:
         valid, j, a_j, a_j1 = _jump_weights(A, jp)
         # the cut cell must lie in the range: j >= l (lower = zeta), j + 1 <= k (upper = z)
@@ -166,7 +166,7 @@ class GridOperator:
     def left_multiply(self, M: np.ndarray) -> GridOperator:
         """M(z) O[v](z) for a matrix function M on the grid, shape (N+1, r', r)."""
         lm = lambda a: np.einsum("kij,kjm->kim", M, a)  # noqa: E731
-        lm2 = lambda a: np.einsum("kij,kljm->klim", M, a)  # noqa: E731
+        lm2 = lambda a: np.einsum("kij,kljm->klim", M, a, optimize=True)  # noqa: E731
         return GridOperator(lm(self.c0), lm(self.d1), lm(self.c1), lm(self.L), lm2(self.V), lm2(self.F))
 
     def compose_inverse_parabolic(self, PI: np.ndarray, PI_z1: np.ndarray | None) -> GridOperator:
@@ -185,13 +185,13 @@ class GridOperator:
         c1 = self.c1 + np.einsum("kij,jm->kim", self.d1, PI11)
         V = (
             self.V
-            + np.einsum("kij,kljm->klim", self.L, PI)
+            + np.einsum("kij,kljm->klim", self.L, PI, optimize=True)
             + trapezoid_compose(self.V, PI, lower="zeta", upper="z")
         )
         F = (
             self.F
-            + np.einsum("kij,ljm->klim", self.d1, PI_z1)
-            + np.einsum("kij,ljm->klim", self.c1, PI[-1])
+            + np.einsum("kij,ljm->klim", self.d1, PI_z1, optimize=True)
+            + np.einsum("kij,ljm->klim", self.c1, PI[-1], optimize=True)
             + trapezoid_compose(self.F, PI, lower="zeta", upper="1")
         )
         k = np.arange(self.n + 1)
@@ -214,7 +214,7 @@ class GridOperator:
         lower = (k[None, :] <= k[:, None])[:, :, None, None]
         V = (
             self.V[:, :, keep]
-            - np.einsum("klij,ljm->klim", K, self.L)
+            - np.einsum("klij,ljm->klim", K, self.L, optimize=True)
             - trapezoid_compose(K, self.V, lower="zeta", upper="z", jumps=jumps)
         ) * lower
         F = self.F[:, :, keep] - trapezoid_compose(K, self.F, lower="0", upper="z", jumps=jumps)

@@ -672,7 +672,7 @@ def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64):  # ty
     # rule graded only toward the breaks and s = 1 left an n-independent 5e-4 in g^ near zeta = 1)
     s, w = _rule_to_one(0.0, np.union1d(breaks, 2.0 ** -np.arange(1.0, 25.0)), panels=panels)
     Qs = Q1(s)  # (S, m, m)
-    Ns = N(s[:, None] * np.ones((1, z.size)), np.ones((s.size, 1)) * z[None, :])  # (S, Z, m, m)
+    Ns = N(s[:, None], z[None, :])  # (S, Z, m, m)
     ghat = N.at_end(z) - np.einsum("s,sij,szjk->zik", w, Qs, Ns)
     # k_w = g^ - int_zeta^1 g^(s) P(s, zeta) ds   (trapezoid on the design grid)
     Zg, Sg = np.meshgrid(z, z, indexing="ij")

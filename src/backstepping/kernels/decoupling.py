@@ -228,8 +228,12 @@ class _Layer:
 
     def shape(self, tau: np.ndarray, zeta: np.ndarray) -> np.ndarray:
         """A(zeta) e^{-nu tau} G(tau, y(zeta)), broadcast (y > 0 off the edge)."""
-        (G,) = _layer_shape(self.kind, tau, self.y(zeta))
-        return self.A(zeta) * np.exp(-self.nu * tau) * G
+        return self.shape_from(tau, self.A(zeta), self.y(zeta))
+
+    def shape_from(self, tau: np.ndarray, A: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """:meth:`shape` with A(zeta), y(zeta) given (evaluated once for several layers and rows)."""
+        (G,) = _layer_shape(self.kind, tau, y)
+        return A * np.exp(-self.nu * tau) * G
 
 
 @dataclass(frozen=True)
@@ -314,8 +318,17 @@ class DecouplingSolution:
             return self._evaluate(z, zeta)
 
     def _evaluate(self, z: np.ndarray, zeta: np.ndarray) -> np.ndarray:
-        z, zeta = np.broadcast_arrays(np.asarray(z, dtype=float), np.asarray(zeta, dtype=float))
+        z0, zeta0 = np.asarray(z, dtype=float), np.asarray(zeta, dtype=float)
+        z, zeta = np.broadcast_arrays(z0, zeta0)
         shape = z.shape
+
+        # functions of one variable are evaluated on the inputs before broadcasting (a tensor grid
+        # s x zeta costs S + Z evaluations of the Chebyshev series, not S Z)
+        def of_zeta(f: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+            return np.broadcast_to(f(np.clip(zeta0, 0.0, 1.0)), shape).ravel()
+
+        def of_z(f: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+            return np.broadcast_to(f(np.clip(z0, 0.0, 1.0)), shape).ravel()
         zf, sf = np.clip(z.ravel(), 0.0, 1.0), np.clip(zeta.ravel(), 0.0, 1.0)
         n, m = self.n, self.m
         ke = np.minimum(np.floor(sf * n).astype(int), n - 1)
@@ -328,17 +341,23 @@ class DecouplingSolution:
         d = (sf - (zf if self.source_line == "diagonal" else 1.0 - zf))[:, None, None]
         val = val + np.abs(d) * (al[:, 0] + al[:, 1] * d)
         out = np.empty((zf.size, m, m))
-        for i in range(m):
-            tz = np.where(zf > 0.0, self._Phi[i](zf), 0.0)
-            for j, col in enumerate(self._columns):
+        taus = [np.where(zf > 0.0, of_z(self._Phi[i]), 0.0) for i in range(m)]
+        for j, col in enumerate(self._columns):
+            layers = []  # (amplitudes, layer, A(zeta), y(zeta)): the ramp shares A, y with the step
+            ay_d = (of_zeta(col.dirichlet.A), of_zeta(col.dirichlet.y)) if np.any(self.corner_jump[:, j]) or np.any(self.corner_ramp[:, j]) else None
+            if ay_d is not None and np.any(self.corner_jump[:, j]):
+                layers.append((-self.corner_jump[:, j], col.dirichlet, *ay_d))
+            if np.any(self.neumann_jump[:, j]):
+                layers.append((self.neumann_jump[:, j], col.neumann, of_zeta(col.neumann.A), of_zeta(col.neumann.y)))
+            if ay_d is not None and np.any(self.corner_ramp[:, j]):
+                layers.append((self.corner_ramp[:, j], col.ramp, *ay_d))
+            inv_theta = 1.0 / of_zeta(col.theta)
+            for i in range(m):
                 v = val[:, i, j]
-                if self.corner_jump[i, j] != 0.0:
-                    v = v - self.corner_jump[i, j] * col.dirichlet.shape(tz, sf)
-                if self.neumann_jump[i, j] != 0.0:
-                    v = v + self.neumann_jump[i, j] * col.neumann.shape(tz, sf)
-                if self.corner_ramp[i, j] != 0.0:
-                    v = v + self.corner_ramp[i, j] * col.ramp.shape(tz, sf)
-                out[:, i, j] = v / col.theta(sf)
+                for amp, lay, Az, yz in layers:
+                    if amp[i] != 0.0:
+                        v = v + amp[i] * lay.shape_from(taus[i], Az, yz)
+                out[:, i, j] = v * inv_theta
         at0 = zf == 0.0  # the initial condition itself (the layers have zero width there)
         if np.any(at0):
             out[at0] = (1 - us[at0]) * self.values[0, ke[at0]] + us[at0] * self.values[0, ke[at0] + 1]
