@@ -1092,6 +1092,25 @@ class HyperbolicKernel:
 
 def _point_weights(ent: _Entry, tr: Sequence[_Hermite], absx: np.ndarray, zeta: np.ndarray, piece: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_point_weights_numpy`` compiled (:mod:`._interpolation`): the same weights, ~20x faster."""
+    from ._interpolation import point_weights
+
+    g = ent.g
+    n = len(absx)
+    nb = len(ent.breaks)
+    sides = np.empty((nb, n))
+    for b, (p, kappa) in enumerate(ent.breaks):
+        sides[b] = np.where((absx - np.abs(tr[p](zeta)) - kappa) / g >= -1e-9, 1.0, -1.0)
+    break_u = ent.break_u if nb else np.zeros((0, ent.N + 1))
+    return point_weights(np.ascontiguousarray(absx / g, dtype=float),
+                         np.ascontiguousarray(np.abs(tr[ent.j](zeta)) / g, dtype=float),
+                         np.ascontiguousarray(piece, dtype=np.intp), sides,
+                         ent.row_lo, ent.row_hi, ent.has_diag, ent.u_diag, ent.base, break_u,
+                         ent.diag_value, ent.N, ent.M, _ORDER)
+
+
+def _point_weights_numpy(ent: _Entry, tr: Sequence[_Hermite], absx: np.ndarray, zeta: np.ndarray, piece: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Weights of K_ij at arbitrary points (|Phi_i(z)| = absx, zeta) of a given piece: cubic
     Lagrange across z-levels (in |Phi_i(z)|/g) of cubic Lagrange values within the levels (in
     |Phi_j(zeta)|/g).  Only levels whose row covers the point on the point's side of every kink

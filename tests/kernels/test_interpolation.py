@@ -1,0 +1,63 @@
+"""The compiled point interpolation of the hyperbolic kernel equals the numpy reference.
+
+``kernels._interpolation.point_weights`` (numba) must give the weights of
+``hyperbolic._point_weights_numpy`` to rounding, at random points of the triangle, on the
+diagonal, at z = 1 and on both sides of the jump lines, for the examples and for random plants
+with kink lines (n_- up to 4, n_+ up to 3)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backstepping import Plant
+from backstepping.kernels import hyperbolic as H
+from backstepping.kernels.hyperbolic import solve_hyperbolic_kernel_for
+from backstepping.random_plants import random_plant
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def _points(rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:
+    z = rng.random(count)
+    s = z * rng.random(count)
+    grid = np.linspace(0.0, 1.0, 41)
+    z = np.concatenate([z, grid, np.ones(41), grid, np.full(41, 1e-3)])
+    s = np.concatenate([s, grid, grid, np.zeros(41), np.linspace(0.0, 1e-3, 41)])
+    return z, s
+
+
+def _compare(K: H.HyperbolicKernel, rng: np.random.Generator) -> int:
+    z, s = _points(rng, 3000)
+    checked = 0
+    for ents in K._entries:
+        for ent in ents:
+            absx = np.abs(K._transit[ent.i](z))
+            pieces = [np.zeros(len(z), dtype=np.intp)]
+            if ent.two_piece:  # every point as seen from both sides (one-sided limits on the line)
+                pieces.append(np.ones(len(z), dtype=np.intp))
+            for piece in pieces:
+                c1, w1, k1 = H._point_weights(ent, K._transit, absx, s, piece)
+                c2, w2, k2 = H._point_weights_numpy(ent, K._transit, absx, s, piece)
+                np.testing.assert_allclose(w1, w2, rtol=0, atol=1e-13)
+                np.testing.assert_allclose(k1, k2, rtol=0, atol=1e-13)
+                used = w2 != 0.0
+                assert np.array_equal(c1[used], c2[used])
+                checked += 1
+    return checked
+
+
+@pytest.mark.parametrize("name", ["paper-example-1.toml", "paper-example-2.toml"])
+def test_examples(name: str) -> None:
+    K = solve_hyperbolic_kernel_for(Plant.from_toml(EXAMPLES / name), n=40, rows="all")
+    assert _compare(K, np.random.default_rng(7)) >= 4
+
+
+@pytest.mark.parametrize("seed", [3, 11, 29])
+def test_random_plants_with_kinks(seed: int) -> None:
+    rp = random_plant(seed, form="feedback", n_minus=3, n_plus=2)
+    K = solve_hyperbolic_kernel_for(rp.plant, n=30, rows="all")
+    assert any(ent.breaks for ents in K._entries for ent in ents)  # the kink branches are reached
+    assert _compare(K, np.random.default_rng(seed)) >= 25
