@@ -98,6 +98,8 @@ def trapezoid_compose(A: np.ndarray, B: np.ndarray, *, lower: str, upper: str,
     piecewise (module docstring), O(N^2) each.
     """
     n1 = A.shape[0]
+    if not np.any(B) or (not jumps and not np.any(A)):  # a coupling the plant does not have
+        return np.zeros((n1, n1, A.shape[2], B.shape[3]))
     h = 1.0 / (n1 - 1)
     k = np.arange(n1)
     Am = A * (k[None, :] <= k[:, None])[:, :, None, None] if upper == "z" else A

@@ -231,11 +231,10 @@ def _lower_kernel(z: np.ndarray, values: np.ndarray, *, band: int = 4):  # type:
             sl = slice(c0, c0 + chunk)
             ia, wa = _stencil4(af[sl], N)
             ib, wb = _stencil4(bf[sl], N)
-            acc = np.zeros((wa.shape[0],) + values.shape[2:])
-            for p in range(4):
-                blk = E[(ia + p)[:, None], ib[:, None] + r4[None, :]]  # (P, 4, r, c)
-                acc += wa[:, p, None, None] * np.einsum("pq,pq...->p...", wb, blk)
-            out[sl] = acc
+            w16 = (wa[:, :, None] * wb[:, None, :]).reshape(-1, 16)  # tensor-product weights
+            blk = E[(ia[:, None, None] + r4[None, :, None]), (ib[:, None, None] + r4[None, None, :])]  # (P, 4, 4, r, c)
+            blk = blk.reshape((blk.shape[0], 16, -1))
+            out[sl] = np.matmul(w16[:, None, :], blk)[:, 0].reshape((-1,) + values.shape[2:])
         on = af == bf
         if np.any(on):
             out[on] = diagonal(af[on])
