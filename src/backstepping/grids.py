@@ -3,12 +3,26 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["UniformGrid"]
+__all__ = ["UniformGrid", "gauss_legendre"]
+
+
+@lru_cache(maxsize=64)
+def _gauss_legendre(order: int) -> tuple[np.ndarray, np.ndarray]:
+    x, w = np.polynomial.legendre.leggauss(order)
+    x.setflags(write=False)
+    w.setflags(write=False)
+    return x, w
+
+
+def gauss_legendre(order: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes and weights of the ``order``-point Gauss-Legendre rule on [-1, 1] (read-only arrays,
+    computed once per order: ``numpy.polynomial.legendre.leggauss`` solves an eigenproblem per call)."""
+    return _gauss_legendre(int(order))
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ from functools import cached_property
 
 import numpy as np
 
+from ..grids import gauss_legendre
 from ..kernels.hyperbolic import ObserverHyperbolicKernel, solve_observer_hyperbolic_kernel_for
 from ..kernels.parabolic import ObserverParabolicKernel, solve_observer_parabolic_kernel_for
 from ..kernels.volterra import inverse_parabolic_kernel, trapezoid_weights, volterra_apply
@@ -59,7 +60,7 @@ def _interp_fn(z: np.ndarray, values: np.ndarray) -> Callable[[np.ndarray], np.n
 def _smoothstep_rule(lo: float, hi: float, panels: int, order: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Gauss rule on [lo, hi] after s = lo + (hi - lo)(3t^2 - 2t^3): exact enough for integrands
     with (s - lo)^{-1/2} or (hi - s)^{-1/2} ends (the Jacobian 6t(1-t) cancels them)."""
-    gx, gw = np.polynomial.legendre.leggauss(order)
+    gx, gw = gauss_legendre(order)
     edges = np.linspace(0.0, 1.0, panels + 1)
     t = (0.5 * (gx[None, :] + 1.0) * np.diff(edges)[:, None] + edges[:-1, None]).ravel()
     wt = (0.5 * gw[None, :] * np.diff(edges)[:, None]).ravel()

@@ -47,6 +47,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import scipy.linalg as sla
 
+from ..grids import gauss_legendre
+
 if TYPE_CHECKING:  # pragma: no cover
     from ..kernels.cascade import CascadeKernel
     from ..kernels.decoupling import DecouplingSolution
@@ -114,7 +116,7 @@ class GridIntegralOperator:
 
 
 def _panel_points(edges: np.ndarray, gauss: int) -> tuple[np.ndarray, np.ndarray]:
-    x, w = np.polynomial.legendre.leggauss(gauss)
+    x, w = gauss_legendre(gauss)
     lo, hi = edges[:-1], edges[1:]
     keep = hi > lo
     lo, hi = lo[keep], hi[keep]
@@ -575,7 +577,7 @@ def _sqrt_end_integration(kernel: KernelFn, z: np.ndarray, breaks: Callable[[int
     """Product integration of int_0^{z_k} Kern(z_k, zeta) f(zeta) dzeta for a kernel with a
     (z_k - zeta)^{-1/2} singularity at the diagonal: substitution zeta = z_k - u^2 (the integrand
     2u Kern f is smooth in u), panels in u at the images of the nodes of z and of ``breaks``."""
-    x, w = np.polynomial.legendre.leggauss(gauss)
+    x, w = gauss_legendre(gauss)
     Z, S, W, Kidx = [], [], [], []
     for k in range(1, z.size):
         b = float(z[k])

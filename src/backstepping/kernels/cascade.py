@@ -65,6 +65,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import solve_triangular
 
+from ..grids import gauss_legendre
 from ._base import ConvergenceError, SolverDiagnostics
 
 __all__ = [
@@ -337,7 +338,7 @@ def _row_matrices(pb: _Problem, g: _SGrid, i: int, panels: int) -> np.ndarray:
     Nn = len(ns)
     S = g.s[ns]
     Zn = g.z[ns]
-    xg, wg = np.polynomial.legendre.leggauss(_GAUSS)
+    xg, wg = gauss_legendre(_GAUSS)
     half_pi = 0.5 * np.pi
     # piece ends in theta, (Nn, n_pieces + 1)
     th_cut = np.arcsin(np.minimum(g.sqrt_bp[None, :] / S[:, None], 1.0))
@@ -693,7 +694,7 @@ def _transform_matrix(kern: CascadeKernel, z: np.ndarray) -> np.ndarray:
     out_n = np.arange(1, Nz)
     zn = z[1:]
     rz = np.sqrt(zn)
-    xg, wg = np.polynomial.legendre.leggauss(_GAUSS_T)
+    xg, wg = gauss_legendre(_GAUSS_T)
     lam0 = np.array([float(_lam(f, 0.0)) for f in kern.lam_minus])
     for i in range(m):
         tri = kern._tr[i]
