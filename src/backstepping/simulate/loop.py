@@ -13,7 +13,10 @@ from .integrate import consistent_initial_state, integrate_dae, pure_algebraic_r
 from .feedback import GainFunction, close_loop, feedback_matrix
 from .system import DiscretePlant, Forcing, discretise
 
-__all__ = ["SimulationOptions", "SimulationResult", "simulate_open_loop", "simulate_state_feedback", "simulate_discrete"]
+#: the simulation schemes of :class:`SimulationOptions`
+SCHEMES: tuple[str, ...] = ("fd", "characteristics")
+
+__all__ = ["SCHEMES", "SimulationOptions", "SimulationResult", "simulate_open_loop", "simulate_state_feedback", "simulate_discrete"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -22,12 +25,16 @@ class SimulationOptions:
 
     ``n_w``, ``n_x``: cells of the parabolic and hyperbolic grids; ``dt``: time step (default:
     the hyperbolic grid's CFL step h_x / max|lambda|); ``n_out``: number of stored time points.
+    ``scheme``: ``"fd"`` (the DAE of :mod:`.system`, upwind-biased FD + SDIRK2) or
+    ``"characteristics"`` (exact transport along characteristics + BDF2, :mod:`.characteristics`:
+    the hyperbolic grids follow from dt, n_x is then only the output grid of x).
     """
 
     n_w: int = 64
     n_x: int = 256
     dt: float | None = None
     n_out: int = 301
+    scheme: str = "fd"
 
     def __post_init__(self) -> None:
         if self.n_w < 4 or self.n_x < 8:
@@ -36,6 +43,8 @@ class SimulationOptions:
             raise ValueError("dt must be positive")
         if self.n_out < 2:
             raise ValueError("n_out must be >= 2")
+        if self.scheme not in SCHEMES:
+            raise ValueError(f"scheme must be one of {', '.join(SCHEMES)}, got {self.scheme!r}")
 
 
 @dataclass(frozen=True)
@@ -140,6 +149,12 @@ def simulate_open_loop(
     progress: Callable[[float], None] | None = None,
 ) -> SimulationResult:
     """Simulate (plant) with the input u(t) (zero by default) from the plant's initial state."""
+    if options.scheme == "characteristics":
+        from .characteristics import simulate_characteristics, simulation_result
+
+        run = simulate_characteristics(plant, t_end=t_end, dt=time_step(plant, options), n_w=options.n_w,
+                                       n_out=options.n_out, u=u, progress=progress)
+        return simulation_result(run, n_x=options.n_x, mode="open-loop")
     disc = discretise(plant, n_w=options.n_w, n_x=options.n_x)
     dt = options.dt if options.dt is not None else _default_dt(plant, options.n_x)
     return simulate_discrete(disc, t_end=t_end, u=u, dt=dt, n_out=options.n_out, progress=progress)
@@ -155,6 +170,12 @@ def simulate_state_feedback(
     progress: Callable[[float], None] | None = None,
 ) -> SimulationResult:
     """Simulate (plant) in closed loop with u = int k_w w + int k_x x - G_3[w] - Q_- x_+(1)."""
+    if options.scheme == "characteristics":
+        from .characteristics import simulate_characteristics, simulation_result
+
+        run = simulate_characteristics(plant, t_end=t_end, dt=time_step(plant, options), n_w=options.n_w,
+                                       n_out=options.n_out, k_w=k_w, k_x=k_x, progress=progress)
+        return simulation_result(run, n_x=options.n_x, mode="state-feedback")
     disc = discretise(plant, n_w=options.n_w, n_x=options.n_x)
     dt = options.dt if options.dt is not None else _default_dt(plant, options.n_x)
     Kfb = feedback_matrix(disc, k_w=k_w, k_x=k_x)
