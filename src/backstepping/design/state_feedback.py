@@ -644,7 +644,7 @@ class _StageClock:
         self._last = now
 
 
-def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64):  # type: ignore[no-untyped-def]
+def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64, extra_panels: int = 16):  # type: ignore[no-untyped-def]
     """The gains of (sff1), (sfb2) in original coordinates:
 
     g^(zeta) = N(1, zeta) - int_0^1 Q(1, s) N(s, zeta) ds,
@@ -656,7 +656,14 @@ def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64):  # ty
     zeta = 1 (the (1 - zeta)^{-1/2} part of Q(1, .) kept apart).  Every integral is split where
     its integrand jumps (Q(1, .) at its ``boundary_trace.jumps``, ^-K(., zeta) across its jump
     lines) and mapped by s = b - L v^2 toward the points b where Q(1, .) is singular or behaves like
-    sqrt(b - s): O(h^2) in L1 for both gains (``tests/design/test_gains.py``).
+    sqrt(b - s): O(h^2) in L1 for both gains (``tests/design/test_gains.py``).  ``panels``: 8-point
+    Gauss panels per unit length of the rule of g^ (N is cheap to evaluate; 16 instead of 64 would
+    move k_w by 3e-6 in relative L1 whatever N, 2 % of its error at N = 200); ``extra_panels``: those
+    of the rules at the abscissae of k_x off the design grid (each K evaluated at its points): 16
+    changes k_x by at most 1.3e-7 (examples, N = 30..200) and 6e-7 (ten random plants, n_- <= 4,
+    N = 60) in relative L1 against 64, under 1e-3 of its discretisation error at those N (in max
+    norm 1.4e-5 beside the jump of example 1 at N = 100, where that error is 6e-4), at a quarter of
+    the kernel evaluations (``docs/performance.md``).
     """
     from ..simulate.feedback import GainFunction
 
@@ -733,7 +740,7 @@ def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64):  # ty
         for r, q in enumerate(extra):
             zl = float(zeta[q])
             bq = np.concatenate([breaks] + [lv[r:r + 1] for lv in levels])
-            rules.append(_rule_to_one(zl, bq[(bq > zl) & (bq < 1.0)], panels=max(8, int(panels * (1 - zl)) + 1)))
+            rules.append(_rule_to_one(zl, bq[(bq > zl) & (bq < 1.0)], panels=max(8, int(extra_panels * (1 - zl)) + 1)))
         sq = np.concatenate([r[0] for r in rules])
         wq = np.concatenate([r[1] for r in rules])
         zq = np.concatenate([np.full(r[0].size, zeta[q]) for r, q in zip(rules, extra, strict=True)])
@@ -859,15 +866,11 @@ def _qk_integral(kernels: ControllerKernels, Q1, breaks: np.ndarray, lines) -> n
 
 
 def _jump_level(jl, zeta: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """The level s with jl.zeta(s) = zeta (the jump of K(., zeta) in its first argument), by
-    bisection on the increasing jl.zeta; > 1 (inf) where the line does not reach zeta."""
+    """The level s with jl.zeta(s) = zeta (the jump of K(., zeta) in its first argument): the
+    characteristic |Phi_row(s)| = |Phi_col(zeta)| inverted directly; inf where the line does not
+    reach zeta."""
     zeta = np.asarray(zeta, dtype=float)
     out = np.full(zeta.shape, np.inf)
     ok = zeta <= float(jl.zeta_at_1)
-    lo, hi = zeta[ok].copy(), np.ones(int(ok.sum()))  # zeta*(s) <= s: the level is >= zeta
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        up = np.asarray(jl.zeta(mid)) < zeta[ok]
-        lo, hi = np.where(up, mid, lo), np.where(up, hi, mid)
-    out[ok] = 0.5 * (lo + hi)
+    out[ok] = np.maximum(jl.level(zeta[ok]), zeta[ok])  # zeta*(s) <= s: the level is >= zeta
     return out

@@ -976,6 +976,12 @@ class JumpLine:
         x = np.abs(self._phi_row(np.asarray(z, dtype=float)))
         return self._phi_col.inv(self._phi_col.sign * x)
 
+    def level(self, zeta: np.ndarray | float) -> np.ndarray:
+        """The level z of the jump line at zeta (the inverse of :meth:`zeta`; clipped to [0, 1]:
+        the caller tells by ``zeta_at_1`` whether the line reaches zeta)."""
+        y = np.abs(self._phi_col(np.asarray(zeta, dtype=float)))
+        return self._phi_row.inv(self._phi_row.sign * y)
+
 
 @dataclass(frozen=True, kw_only=True)
 class EntryNodes:
