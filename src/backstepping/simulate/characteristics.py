@@ -223,8 +223,9 @@ class CharacteristicSystem:
         k = self.inflow_minus.size
         E = np.zeros((self.n_x_total, k))
         E[self.inflow_minus, np.arange(k)] = 1.0
-        Z = lu.solve(E)
-        C = np.linalg.inv(np.eye(k) - Wx @ Z)
+        with np.errstate(under="ignore"):  # far-away responses decay below the normal range harmlessly
+            Z = lu.solve(E)
+            C = np.linalg.inv(np.eye(k) - Wx @ Z)
 
         def solve(b: np.ndarray) -> np.ndarray:
             y = lu.solve(b)
@@ -426,6 +427,11 @@ def characteristic_system(
             for k in range(p_):
                 U[i, Nw + xp1[k]] -= plant.Qminus[i, k]
         U[:, :Nw] -= w_functional("G3", m)
+        if plant.has("G3_2"):  # w'(1) by the one-sided second-order difference (reported input only)
+            G32 = plant.block("G3_2").value()
+            for i in range(m):
+                e = i * sw + sw - 1
+                U[:, [e, e - 1, e - 2]] -= G32[:, i][:, None] * (np.array([3.0, -4.0, 1.0]) / (2.0 * hw))[None, :]
         input_rows = sp.csr_matrix(U)
     for i in range(m):
         Bu[xm1[i], i] = 1.0
@@ -518,8 +524,9 @@ def simulate_characteristics(
     sys_ = characteristic_system(plant, dt=h, n_w=n_w, k_w=k_w, k_x=k_x)
     m = plant.n_minus
     lu_x = sys_.solver()
-    first = _coupling(sys_, lu_x, 1.0)
-    bdf2 = _coupling(sys_, lu_x, 2.0 / 3.0)
+    with np.errstate(under="ignore"):
+        first = _coupling(sys_, lu_x, 1.0)
+        bdf2 = _coupling(sys_, lu_x, 2.0 / 3.0)
 
     def uu(t: float) -> np.ndarray:
         return np.zeros(m) if u is None else np.asarray(u(t), dtype=float).reshape(m)
@@ -536,7 +543,7 @@ def simulate_characteristics(
     inflow = sys_.offsets[:-1]
     X_given = X.copy()
     X, w = _consistent(sys_, X, w, uu(0.0))
-    X_out0 = X.copy()
+    X_out0, X_cons = X.copy(), X.copy()
     X_out0[inflow] = X_given[inflow]
     X[inflow] = 0.5 * (X[inflow] + X_given[inflow])
     Gw = sys_.Eg @ (sys_.Gmat @ w)
@@ -575,7 +582,9 @@ def simulate_characteristics(
             if progress is not None:
                 progress(step / total)
     if sys_.input_rows is not None:
-        u_out = np.asarray((sys_.input_rows @ np.concatenate([W_out, X_out], axis=1).T).T)
+        X_in = X_out.copy()
+        X_in[0] = X_cons  # u(0): the feedback acting at t = 0+ (the consistent inflow values)
+        u_out = np.asarray((sys_.input_rows @ np.concatenate([W_out, X_in], axis=1).T).T)
     else:
         u_out = np.array([uu(t) for t in t_out])
     return CharacteristicRun(system=sys_, t=t_out, w=W_out, X=X_out, u=u_out, norm=sys_.norm(W_out, X_out),
