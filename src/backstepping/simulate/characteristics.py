@@ -546,38 +546,46 @@ def simulate_characteristics(
     X_out0, X_cons = X.copy(), X.copy()
     X_out0[inflow] = X_given[inflow]
     X[inflow] = 0.5 * (X[inflow] + X_given[inflow])
-    Gw = sys_.Eg @ (sys_.Gmat @ w)
-    F = sys_.Amat @ X + Gw
-    Mw = sys_.Mw
-    Hb = sys_.Hb
+    mass = sys_.Mw.diagonal()
     w_prev = w
     t_out = np.linspace(0.0, t_end, n_int + 1)
     W_out = np.empty((n_int + 1, w.size))
     X_out = np.empty((n_int + 1, X.size))
     W_out[0], X_out[0] = w, X_out0
     half = 0.5 * h
-    half_mask = half * sys_.differential
+    # the right side of one step as ONE sparse operator on v = (x^n, G_1[w^n], G_1[w_p], w_p) at the
+    # parabolic nodes: shift (x + dt/2 (A x + G_1[w^n])) + dt/2 G_1[w_p] (new time, fed rows) + C_w w_p
+    Nx = sys_.n_x_total
+    shift = sys_.shift
+    S1 = shift @ (sp.identity(Nx) + half * sys_.Amat)
+    SE = half * (shift @ sys_.Eg)
+    ME = sp.diags(half * sys_.differential) @ sys_.Eg
+    rhs_op = sp.hstack([S1, SE, ME, sys_.Cw]).tocsr()
+    Gmat = sys_.Gmat
+    Bu = sys_.Bu
+    MH = [cp.Minv @ sys_.Hb.toarray() for cp in (first, bdf2)]
     step = 0
     total = n_int * per_out
     with np.errstate(under="ignore"):
         for k in range(1, n_int + 1):
             for _ in range(per_out):
                 cp = first if step == 0 else bdf2
-                hist = Mw @ w if step == 0 else Mw @ ((4.0 * w - w_prev) / 3.0)
+                mh = MH[0] if step == 0 else MH[1]
+                hist = mass * w if step == 0 else mass * ((4.0 * w - w_prev) / 3.0)
                 wp = cp.lu_w(hist)
-                Gp = sys_.Eg @ (sys_.Gmat @ wp)
+                g = (Gmat @ np.stack([w, wp], axis=1)).T.ravel()
                 step += 1
-                rhs = sys_.shift @ (X + half * F) + half_mask * Gp + sys_.Cw @ wp + sys_.Bu @ uu(step * h)
+                rhs = rhs_op @ np.concatenate((X, g, wp))
+                if u is not None:
+                    rhs += Bu @ uu(step * h)
                 xp = lu_x(rhs)
                 if cp.Sw.shape[1]:
-                    beta = cp.Minv @ (Hb @ xp)
+                    beta = mh @ xp
                     w_new = wp + cp.Sw @ beta
                     X = xp + cp.XS @ beta
-                    Gw = Gp + cp.GSw @ beta
                 else:
-                    w_new, X, Gw = wp, xp, Gp
+                    w_new, X = wp, xp
                 w_prev, w = w, w_new
-                F = sys_.Amat @ X + Gw
             W_out[k], X_out[k] = w, X
             if progress is not None:
                 progress(step / total)
