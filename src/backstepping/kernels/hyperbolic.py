@@ -1038,9 +1038,10 @@ class HyperbolicKernel:
         A_d = np.asarray(self._A(zi[on_diag]), dtype=float).reshape(-1, self.n, self.n) if np.any(on_diag) else None
         lam_d = np.stack([_lam_values(f, zi[on_diag]) for f in self._lam], axis=-1) if A_d is not None else None
         idx = np.nonzero(inside)[0]
+        at_z, at_zeta = _TransitAt(self._transit, zi), _TransitAt(self._transit, si)
         for a, ents in enumerate(self._entries):
             for ent in ents:
-                val = _evaluate(ent, self._transit, zi, si, side)
+                val = _evaluate(ent, self._transit, zi, si, side, at_z, at_zeta)
                 if A_d is not None and lam_d is not None and ent.j != ent.i:
                     # K_ij(z, z) = a_ij(z) / (lambda_j(z) - lambda_i(z)) exactly, (app:k1) line 7;
                     # the origin of an entry with a jump line also belongs to the zeta = 0 side
@@ -1096,20 +1097,22 @@ class HyperbolicKernel:
         return np.unique(np.array([jl.zeta_at_1 for jl in self.jump_lines], dtype=float))
 
 
-def _point_weights(ent: _Entry, tr: Sequence[_Hermite], absx: np.ndarray, zeta: np.ndarray, piece: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``_point_weights_numpy`` compiled (:mod:`._interpolation`): the same weights, ~20x faster."""
+def _point_weights(ent: _Entry, tr: Sequence[_Hermite], absx: np.ndarray, zeta: np.ndarray, piece: np.ndarray,
+                   at_zeta: _TransitAt | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``_point_weights_numpy`` compiled (:mod:`._interpolation`): the same weights, ~20x faster
+    (``at_zeta``: the transit maps at zeta, if already evaluated)."""
     from ._interpolation import point_weights
 
+    at_zeta = _TransitAt(tr, zeta) if at_zeta is None else at_zeta
     g = ent.g
     n = len(absx)
     nb = len(ent.breaks)
     sides = np.empty((nb, n))
     for b, (p, kappa) in enumerate(ent.breaks):
-        sides[b] = np.where((absx - np.abs(tr[p](zeta)) - kappa) / g >= -1e-9, 1.0, -1.0)
+        sides[b] = np.where((absx - at_zeta(p) - kappa) / g >= -1e-9, 1.0, -1.0)
     break_u = ent.break_u if nb else np.zeros((0, ent.N + 1))
     return point_weights(np.ascontiguousarray(absx / g, dtype=float),
-                         np.ascontiguousarray(np.abs(tr[ent.j](zeta)) / g, dtype=float),
+                         np.ascontiguousarray(at_zeta(ent.j) / g, dtype=float),
                          np.ascontiguousarray(piece, dtype=np.intp), sides,
                          ent.row_lo, ent.row_hi, ent.has_diag, ent.u_diag, ent.base, break_u,
                          ent.diag_value, ent.N, ent.M, _ORDER)
@@ -1187,17 +1190,35 @@ def _point_weights_numpy(ent: _Entry, tr: Sequence[_Hermite], absx: np.ndarray, 
     return cols, w, const
 
 
-def _evaluate(ent: _Entry, tr: Sequence[_Hermite], z: np.ndarray, zeta: np.ndarray, side: Side) -> np.ndarray:
-    """K_ij at arbitrary points of the triangle (one-sided on the jump line as ``side`` says)."""
+class _TransitAt:
+    """|Phi_c(s)| for every component c at fixed points s, each evaluated once (the entries of a
+    kernel share their components' transit maps)."""
+
+    def __init__(self, tr: Sequence[_Hermite], s: np.ndarray) -> None:
+        self._tr, self._s = tr, s
+        self._values: dict[int, np.ndarray] = {}
+
+    def __call__(self, c: int) -> np.ndarray:
+        if c not in self._values:
+            self._values[c] = np.abs(self._tr[c](self._s))
+        return self._values[c]
+
+
+def _evaluate(ent: _Entry, tr: Sequence[_Hermite], z: np.ndarray, zeta: np.ndarray, side: Side,
+              at_z: _TransitAt | None = None, at_zeta: _TransitAt | None = None) -> np.ndarray:
+    """K_ij at arbitrary points of the triangle (one-sided on the jump line as ``side`` says);
+    ``at_z``, ``at_zeta``: the transit maps at z and zeta, shared by the entries of one call."""
     assert ent.values is not None
-    absx = np.abs(tr[ent.i](z))
+    at_z = _TransitAt(tr, z) if at_z is None else at_z
+    at_zeta = _TransitAt(tr, zeta) if at_zeta is None else at_zeta
+    absx = at_z(ent.i)
     if ent.two_piece:
-        chi = (absx - np.abs(tr[ent.j](zeta))) / ent.g
+        chi = (absx - at_zeta(ent.j)) / ent.g
         default = 0 if side == "below" else 1
         piece = np.where(chi > 1e-9, 0, np.where(chi < -1e-9, 1, default)).astype(np.intp)
     else:
         piece = np.zeros(len(z), dtype=np.intp)
-    cols, w, const = _point_weights(ent, tr, absx, zeta, piece)
+    cols, w, const = _point_weights(ent, tr, absx, zeta, piece, at_zeta)
     return (w * ent.values[cols]).sum(axis=1) + const
 
 
