@@ -1,10 +1,18 @@
-"""Open-loop simulation benchmark: time and error against grid size.
+"""Open-loop simulation benchmark: accuracy per second of the two schemes (issue 11, item 4a).
 
-Plant: paper example 1 with G3_2 removed (a well-posed open loop), t in [0, 3], u = 0.
-Error: max over the stored times of the relative error of the norm trajectory against a
-reference run on a grid refined twice over (n_w = 256, n_x = 1024, CFL 1/2).
+Plant: paper example 1 with G3_2 removed (a well-posed open loop), t in [0, 3], u = 0.  The initial
+data violate (hyprfref3) at (z, t) = (1, 0): jumps leave there into x_- and are reflected for ever
+between x_- and x_+ (Q_+ = I, Q_- = -2 I), and x_-(0) feeds them into w(1) = H_3^1 x_-(0).
+Error: max over the stored times (n_out = 301) of the relative error of the norm trajectory
+(||w||_w^2 + ||x||^2)^{1/2} against a reference from the characteristic scheme, Richardson-
+extrapolated in n_w and dt (both second order there):
+    R = N(256, 1/8192) + [N(256, 1/8192) - N(128, 1/8192)] / 3 + [N(128, 1/8192) - N(128, 1/4096)] / 3
+(with n_w = 512 instead it changes by 1e-8; it agrees with the FD run n_w = 256, n_x = 1024, CFL 1/2
+to 5e-7 at t = 3, and by 6e-4 at most, which is that run's own error: FD converges to R like
+1.5e-3, 1.0e-3, 6e-4 for n_x = 256, 512, 1024).  See docs/simulation-numerics.md.
 
-Run:  python benchmarks/simulate_open_loop.py
+Run:  python benchmarks/simulate_open_loop.py            (about 2 minutes; wall clock per run)
+      OPENBLAS_NUM_THREADS=1 python benchmarks/simulate_open_loop.py   (on a loaded machine)
 """
 
 from __future__ import annotations
@@ -18,23 +26,46 @@ from backstepping import Plant
 from backstepping.simulate import SimulationOptions, simulate_open_loop
 
 ROOT = Path(__file__).resolve().parents[1]
+T_END = 3.0
+LAM_MAX = 8.0  # max |lambda| of example 1: the FD CFL step is h_x / 8
+
+
+def run(plant: Plant, options: SimulationOptions) -> tuple[np.ndarray, float, int]:
+    """(norm trajectory, wall clock seconds, steps) of one simulation."""
+    t0 = time.perf_counter()
+    res = simulate_open_loop(plant, t_end=T_END, options=options)
+    return res.norm, time.perf_counter() - t0, res.steps
+
+
+def reference(plant: Plant) -> np.ndarray:
+    """The Richardson-extrapolated characteristic reference of the module docstring."""
+    n = {
+        (nw, inv): run(plant, SimulationOptions(n_w=nw, dt=1.0 / inv, scheme="characteristics"))[0]
+        for nw, inv in ((128, 4096), (128, 8192), (256, 8192))
+    }
+    return n[256, 8192] + (n[256, 8192] - n[128, 8192]) / 3.0 + (n[128, 8192] - n[128, 4096]) / 3.0
 
 
 def main() -> None:
     plant = Plant.from_toml(ROOT / "examples" / "paper-example-1.toml").without("G3_2")
-    lam_max = 8.0
-    ref = simulate_open_loop(
-        plant, t_end=3.0, options=SimulationOptions(n_w=256, n_x=1024, dt=0.5 / 1024 / lam_max)
-    ).norm
-    print(f"{'n_w':>5} {'n_x':>5} {'CFL':>4} {'unknowns':>8} {'steps':>6} {'time [s]':>9} {'max rel. err':>12}")
-    for n_w, n_x, cfl in [(32, 128, 1), (64, 128, 1), (64, 256, 2), (64, 256, 1), (128, 256, 1), (128, 512, 2), (128, 512, 1)]:
-        t0 = time.perf_counter()
-        res = simulate_open_loop(
-            plant, t_end=3.0, options=SimulationOptions(n_w=n_w, n_x=n_x, dt=cfl / n_x / lam_max)
-        )
-        elapsed = time.perf_counter() - t0
-        err = float(np.max(np.abs(res.norm - ref) / ref))
-        print(f"{n_w:5d} {n_x:5d} {cfl:4g} {int(res.diagnostics['unknowns']):8d} {res.steps:6d} {elapsed:9.3f} {err:12.2e}")
+    ref = reference(plant)
+    print(f"{'scheme':>16} {'n_w':>5} {'n_x':>5} {'dt':>10} {'steps':>6} {'time [s]':>9} {'max rel. err':>12} {'at t':>5}")
+    cases: list[tuple[str, int, int, float]] = [
+        ("fd", 32, 128, 1.0 / 128 / LAM_MAX),
+        ("fd", 64, 256, 2.0 / 256 / LAM_MAX),
+        ("fd", 64, 256, 1.0 / 256 / LAM_MAX),
+        ("fd", 128, 512, 1.0 / 512 / LAM_MAX),
+        ("characteristics", 32, 256, 1.0 / 1024),
+        ("characteristics", 64, 256, 1.0 / 1024),
+        ("characteristics", 64, 256, 1.0 / 1536),
+        ("characteristics", 64, 256, 1.0 / 2048),
+        ("characteristics", 128, 256, 1.0 / 4096),
+    ]
+    for scheme, n_w, n_x, dt in cases:
+        norm, seconds, steps = run(plant, SimulationOptions(n_w=n_w, n_x=n_x, dt=dt, scheme=scheme))
+        err = np.abs(norm - ref) / ref
+        k = int(np.argmax(err))
+        print(f"{scheme:>16} {n_w:5d} {n_x:5d} {dt:10.3e} {steps:6d} {seconds:9.3f} {err[k]:12.2e} {k * T_END / (ref.size - 1):5.2f}")
     print(f"reference norm at t = 3: {ref[-1]:.6f}")
 
 
