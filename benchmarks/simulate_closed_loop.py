@@ -21,7 +21,11 @@ import numpy as np
 
 from backstepping import Plant
 from backstepping.design.state_feedback import design_state_feedback
-from backstepping.simulate import GainFunction, SimulationOptions, simulate_state_feedback
+from backstepping.simulate import (
+    GainFunction,
+    SimulationOptions,
+    simulate_state_feedback,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 T_END = 3.0
@@ -55,7 +59,7 @@ def main() -> None:
         ("characteristics", 128, 256, 1.0 / 2048),
         ("characteristics", 128, 256, 1.0 / 3072),
     ]
-    late = int(round(0.6 / T_END * (ref.size - 1)))
+    late = round(0.6 / T_END * (ref.size - 1))
     for scheme, n_w, n_x, dt in cases:
         norm, seconds, steps = run(plant, k_w, k_x, SimulationOptions(n_w=n_w, n_x=n_x, dt=dt, scheme=scheme))
         err = np.abs(norm - ref) / ref

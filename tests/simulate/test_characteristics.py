@@ -13,7 +13,12 @@ from scipy.integrate import quad, solve_ivp
 from backstepping import Plant
 from backstepping.grids import UniformGrid
 from backstepping.plantfile import loads_plant
-from backstepping.simulate import GainFunction, SimulationOptions, simulate_open_loop, simulate_state_feedback
+from backstepping.simulate import (
+    GainFunction,
+    SimulationOptions,
+    simulate_open_loop,
+    simulate_state_feedback,
+)
 from backstepping.simulate.characteristics import (
     characteristic_grid,
     hat_moments_on_nodes,
@@ -66,13 +71,13 @@ def _exponential_solution_unguarded() -> tuple[Plant, float, float]:
     (again an initial value problem; the Volterra term int_0^z a(z) b(zeta) psi is carried as an
     extra state); u_0 from (hyprfref3) at z = 1."""
     base = loads_plant(MODE_PLANT)
-    th = lambda z: 1.0 + 0.3 * z  # noqa: E731
+    th = lambda z: 1.0 + 0.3 * z
     f, q = 0.5, 0.4
-    tol = dict(rtol=1e-12, atol=1e-14, method="DOP853", dense_output=True)
+    tol = {"rtol": 1e-12, "atol": 1e-14, "method": "DOP853", "dense_output": True}
     par = solve_ivp(lambda z, y: [y[1], (SIGMA - f) * y[0] / th(z)], (0.0, 1.0), [1.0, q], **tol)
-    psi = lambda z: par.sol(z)[0]  # noqa: E731
-    lam = lambda z: np.array([1.5 + 0.5 * z, -1.0 - 0.5 * z])  # noqa: E731
-    A = lambda z: np.array([[0.0, 0.4], [-0.3 * z, 0.0]])  # noqa: E731
+    psi = lambda z: par.sol(z)[0]
+    lam = lambda z: np.array([1.5 + 0.5 * z, -1.0 - 0.5 * z])
+    A = lambda z: np.array([[0.0, 0.4], [-0.3 * z, 0.0]])
 
     def rhs(z: float, y: np.ndarray) -> np.ndarray:
         phi, vol = y[:2], y[2:]  # vol_j = int_0^z b_j(zeta) psi(zeta) dzeta
@@ -177,7 +182,7 @@ def test_agrees_with_fd_in_closed_loop_with_singular_gains(rng: np.random.Genera
     k_w = GainFunction(zeta, 0.3 * np.sin(np.pi * zeta)[:, None, None] * rng.normal(size=(1, 2, 2)))
     k_x = GainFunction(zeta, 0.2 * np.cos(2 * zeta)[:, None, None] * rng.normal(size=(1, 2, 4)),
                        singular=0.05 * rng.normal(size=(2, 4)))
-    kw = dict(k_w=k_w, k_x=k_x, t_end=1.0)
+    kw = {"k_w": k_w, "k_x": k_x, "t_end": 1.0}
     fd = simulate_state_feedback(plant, options=SimulationOptions(n_w=64, n_x=256, dt=1 / 2048, n_out=51), **kw)
     ch = simulate_state_feedback(
         plant, options=SimulationOptions(n_w=64, dt=1 / 2048, n_out=51, scheme="characteristics"), **kw)

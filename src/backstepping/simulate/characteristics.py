@@ -40,13 +40,13 @@ from .parabolic import diffusion_matrix
 
 __all__ = [
     "CharacteristicGrid",
-    "characteristic_grid",
-    "nodal_interpolation",
-    "hat_moments_on_nodes",
-    "CharacteristicSystem",
-    "characteristic_system",
-    "simulate_characteristics",
     "CharacteristicRun",
+    "CharacteristicSystem",
+    "characteristic_grid",
+    "characteristic_system",
+    "hat_moments_on_nodes",
+    "nodal_interpolation",
+    "simulate_characteristics",
     "simulation_result",
 ]
 
