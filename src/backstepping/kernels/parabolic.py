@@ -873,19 +873,33 @@ class ParabolicKernel:
 
     def P(self, z: np.ndarray | float, zeta: np.ndarray | float) -> np.ndarray:
         """P(z, zeta), shape ``broadcast(z, zeta).shape + (m, m)``; NaN where zeta > z."""
-        z, zeta = np.broadcast_arrays(np.asarray(z, dtype=float), np.asarray(zeta, dtype=float))
-        out = np.empty(z.shape + (self.m, self.m))
+        z0, s0 = np.asarray(z, dtype=float), np.asarray(zeta, dtype=float)
+        z, zeta = np.broadcast_arrays(z0, s0)
+        shape = z.shape
+        out = np.empty(shape + (self.m, self.m))
         inside = (zeta <= z * (1 + 1e-14) + 1e-15) & (zeta >= 0) & (z <= 1)
-        zz = np.where(inside, np.clip(z, 0, 1), 0.0)
-        ss = np.where(inside, np.clip(np.minimum(zeta, z), 0, 1), 0.0)
+        # the functions of one variable on the unbroadcast inputs (a tensor grid z x zeta costs
+        # Z + S evaluations of the Chebyshev series, not Z S); zeta -> min(zeta, z) where zeta
+        # exceeds z by a rounding error (their values at z); the points outside are masked below
+        zc = np.where(np.isfinite(z0), np.clip(z0, 0.0, 1.0), 0.0)
+        sc = np.where(np.isfinite(s0), np.clip(s0, 0.0, 1.0), 0.0)
+        swap = inside & (zeta > z)
+
+        def on_zeta(f: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+            v = np.broadcast_to(f(sc), shape)
+            if np.any(swap):
+                v = v.copy()
+                v[swap] = np.broadcast_to(f(zc), shape)[swap]
+            return v
+
         for i in range(self.m):
-            x = self._comps[i].phi(zz)
-            thi = self._comps[i].theta(zz)
+            x = np.broadcast_to(self._comps[i].phi(zc), shape)
+            thi = np.broadcast_to(self._comps[i].theta(zc), shape)
             for j in range(self.m):
                 e = self._entries[i][j]
-                y = self._comps[j].phi(ss)
+                y = on_zeta(self._comps[j].phi)
                 G = self._interp(e, x, y)
-                val = thi**0.25 * self._comps[j].theta(ss) ** -0.75 * G
+                val = thi**0.25 * on_zeta(self._comps[j].theta) ** -0.75 * G
                 out[..., i, j] = np.where(inside, val, np.nan)
         # on the diagonal the exact data of (app:k1), lines 3-4
         on = inside & (np.abs(z - zeta) <= 1e-14)
