@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -136,10 +137,19 @@ class MatrixFunction:
             kw["z"] = kw["zeta"]
         rows, cols = self.shape
         out = np.empty(shape + (rows, cols))
+        constants = self._constant_entries
         for i, row in enumerate(self.entries):
             for j, f in enumerate(row):
-                out[..., i, j] = np.broadcast_to(np.asarray(f(**kw), dtype=float), shape)
+                c = constants.get((i, j))
+                out[..., i, j] = c if c is not None else np.broadcast_to(np.asarray(f(**kw), dtype=float), shape)
         return out
+
+    @cached_property
+    def _constant_entries(self) -> dict[tuple[int, int], float]:
+        """The entries that are constant expressions, by value (filled without evaluating them:
+        most entries of a plant's matrices are constants, often 0)."""
+        return {(i, j): float(f()) for i, row in enumerate(self.entries) for j, f in enumerate(row)
+                if isinstance(f, Expression) and f.is_constant}
 
     @property
     def is_constant(self) -> bool:
