@@ -1402,3 +1402,34 @@ def test_every_command_takes_quiet() -> None:
     sub = next(a for a in parser._actions if isinstance(a, __import__("argparse")._SubParsersAction))
     for name, command in sub.choices.items():
         assert "--quiet" in command._option_string_actions, name
+
+
+def test_simulate_scheme_option(bounded_plant: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--scheme characteristics`` runs the characteristic scheme (modes open-loop, state-feedback):
+    the same trajectories as the API with ``SimulationOptions(scheme="characteristics")``, and --n-x
+    sets only the output grid of x; the observer and compensator modes refuse it (exit 2, naming
+    --scheme), and so does a plant with blocks the scheme does not discretise (G3_2 in open loop)."""
+    from backstepping.simulate import SimulationOptions, simulate_open_loop
+
+    out = tmp_path / "ch.nc"
+    code, _, err = run(["simulate", bounded_plant, "--mode", "open-loop", "--t-end", "0.2", "--out", out,
+                        "--n-w", "8", "--n-x", "20", "--dt", "0.005", "--n-out", "11", "--scheme", "characteristics"],
+                       capsys)
+    assert code == 0, err
+    r = read_results(out)
+    api = simulate_open_loop(load_plant(bounded_plant), t_end=0.2,
+                             options=SimulationOptions(n_w=8, n_x=20, dt=0.005, n_out=11, scheme="characteristics"))
+    assert r.z_x.size == 21 and r.z_w.size == 9 and r.t.size == 11
+    np.testing.assert_allclose(r.norm, api.norm, rtol=1e-14)
+    fd = simulate_open_loop(load_plant(bounded_plant), t_end=0.2, options=SimulationOptions(n_w=8, n_x=20, dt=0.005, n_out=11))
+    assert np.max(np.abs(fd.norm - api.norm)) > 1e-8  # not the FD run
+    for mode, design in (("observer", ["--mu-o", "6"]), ("compensator", ["--mu-c", "3", "--mu-o", "6"])):
+        code, stdout, err = run(["simulate", EX2, "--mode", mode, *design, "--t-end", "0.1", "--out",
+                                 tmp_path / "o.nc", "--scheme", "characteristics"], capsys)
+        assert code == 2 and stdout == "" and "--scheme" in err and "fd only" in err and "Traceback" not in err, err
+    code, _, err = run(["simulate", EX1, "--mode", "open-loop", "--t-end", "0.1", "--out", tmp_path / "g.nc",
+                        "--scheme", "characteristics"], capsys)
+    assert code == 2 and "--scheme" in err and "G3_2" in err and "Traceback" not in err, err
+    code, _, err = run(_bad_simulate(tmp_path, bounded_plant, ["--scheme", "spectral"]), capsys)
+    assert code == 2 and "--scheme" in err and "invalid choice" in err, err
+    assert files(tmp_path) == ["ch.nc", "plant.toml"]

@@ -8,6 +8,7 @@ Commands::
     backstepping simulate PLANT.toml --mode MODE --t-end T --out RUN.nc
                           [--design DESIGN.nc | --mu-c MU --mu-o MU] [--input EXPR ...]
                           [--plot FIG.png] [--n-w N] [--n-x N] [--dt DT] [--n-out N] [--n N]
+                          [--scheme fd|characteristics]
     backstepping paper [--out DIR]
 
 MODE is ``open-loop``, ``state-feedback`` (sff1), (sfb2), ``observer`` (obs) or ``compensator``
@@ -473,6 +474,7 @@ def _simulation_options(args: argparse.Namespace) -> Any:
             n_x=args.n_x if args.n_x is not None else default.n_x,
             dt=args.dt if args.dt is not None else default.dt,
             n_out=args.n_out if args.n_out is not None else default.n_out,
+            scheme=args.scheme if args.scheme is not None else default.scheme,
         )
     except ValueError as exc:  # the simulator's own limits on the grids
         raise UsageError("--n-w/--n-x/--dt/--n-out", str(exc)) from None
@@ -664,6 +666,12 @@ def _refuse_options_of_other_modes(args: argparse.Namespace) -> None:
         raise UsageError("--mu-o", f"mode {args.mode} uses no observer (the modes observer, compensator do)")
     if args.design is not None and (args.mu_c is not None or args.mu_o is not None):
         raise UsageError("--design", "give either --design DESIGN.nc or --mu-c/--mu-o, not both")
+    if args.scheme not in (None, "fd"):
+        if observer:
+            raise UsageError("--scheme", f"mode {args.mode} is simulated by the scheme fd only (--scheme "
+                             f"{args.scheme} is for the modes open-loop and state-feedback)")
+        if args.mode == "state-feedback" and (args.delay is not None or args.keep_reflection is not None):
+            raise UsageError("--scheme", f"--delay/--keep-reflection are simulated by the scheme fd only, not {args.scheme}")
 
 
 def _require_form(mode: str, plant: Plant, *, path: str) -> None:
@@ -761,6 +769,13 @@ def _simulate(args: argparse.Namespace, out: TextIO) -> int:
     from .simulate.loop import time_step
 
     options = _simulation_options(args)
+    if options.scheme == "characteristics":  # the blocks the scheme does not discretise: bad input
+        from .simulate.characteristics import require_supported
+
+        try:
+            require_supported(plant, closed_loop=args.mode == "state-feedback")
+        except NotImplementedError as exc:
+            raise UsageError("--scheme", f"{args.plant}: {exc}") from None
     u = parse_inputs(args.input, n_minus=plant.n_minus, t_end=args.t_end, dt=time_step(plant, options),
                      n_out=options.n_out)
     if tr is not None:
@@ -1123,6 +1138,12 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--n-x", type=int, metavar="N", help="cells of the hyperbolic grid")
     simulate.add_argument("--dt", type=float, metavar="DT", help="time step")
     simulate.add_argument("--n-out", type=int, metavar="N", help="number of stored time points")
+    simulate.add_argument(
+        "--scheme", choices=("fd", "characteristics"),
+        help="fd (default: upwind FD + SDIRK2) or characteristics (exact transport along the characteristics + "
+        "BDF2; modes open-loop, state-feedback; --dt sets its hyperbolic resolution, --n-x only the output grid "
+        "of x; docs/simulation-numerics.md)",
+    )
     from .cli_robustness import add_delay_arguments, add_robustness_parser
 
     add_delay_arguments(simulate)

@@ -202,3 +202,18 @@ def test_options_and_unsupported_blocks() -> None:
     plant = _example_1()  # G3_2 (w'(1) in the actuated BC) is not discretised in open loop
     with pytest.raises(NotImplementedError, match="G3_2"):
         simulate_open_loop(plant, t_end=0.1, options=SimulationOptions(scheme="characteristics"))
+
+
+@pytest.mark.parametrize("mode", ["observer", "compensator"])
+def test_observer_modes_refuse_the_characteristic_scheme(mode: str) -> None:
+    """The observer and compensator loops are FD only: another scheme is refused, not ignored."""
+    from backstepping.plant import PlantError
+    from backstepping.simulate.observer import simulate_compensator, simulate_observer
+
+    options = SimulationOptions(scheme="characteristics")
+    plant = _example_1()
+    with pytest.raises(PlantError, match="scheme 'fd' only, not 'characteristics'"):
+        if mode == "observer":
+            simulate_observer(plant, gains=None, t_end=0.1, options=options)  # type: ignore[arg-type]
+        else:
+            simulate_compensator(plant, gains=None, k_w=None, k_x=None, t_end=0.1, options=options)  # type: ignore[arg-type]

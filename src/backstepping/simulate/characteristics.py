@@ -46,6 +46,7 @@ __all__ = [
     "characteristic_system",
     "hat_moments_on_nodes",
     "nodal_interpolation",
+    "require_supported",
     "simulate_characteristics",
     "simulation_result",
 ]
@@ -251,8 +252,9 @@ class CharacteristicSystem:
             return np.sqrt(w**2 @ self.weights_w + X**2 @ self.weights_x)
 
 
-def _refuse_unsupported(plant: Plant, *, closed_loop: bool) -> None:
-    """Blocks the characteristic scheme does not discretise (see the module docstring)."""
+def require_supported(plant: Plant, *, closed_loop: bool) -> None:
+    """Raise :class:`NotImplementedError` naming the blocks of (plant) the characteristic scheme
+    does not discretise (see the module docstring); nothing if it can simulate the plant."""
     bad = [b for b in ("H1_1", "H1_2", "H1_3", "H1_4", "H1_5", "G1_2", "G2_2") if plant.has(b)]
     if plant.has("G3_2") and not closed_loop:
         bad.append("G3_2")
@@ -271,7 +273,7 @@ def characteristic_system(
     closed = k_w is not None
     if closed != (k_x is not None):
         raise ValueError("give both k_w and k_x, or neither")
-    _refuse_unsupported(plant, closed_loop=closed)
+    require_supported(plant, closed_loop=closed)
     m, p_, n = plant.n_minus, plant.n_plus, plant.n
     gw = UniformGrid(n_w)
     zw = gw.nodes

@@ -716,6 +716,17 @@ def _result(
     )
 
 
+def _require_fd(options: SimulationOptions, *, mode: str) -> None:
+    """The observer loops are simulated by the FD scheme only: refuse another ``options.scheme``
+    (a PlantError, as the other refusals of this module) instead of silently ignoring it."""
+    if options.scheme != "fd":
+        raise PlantError(
+            f"mode {mode} is simulated by the scheme 'fd' only, not {options.scheme!r} "
+            "(the characteristic scheme covers the modes open-loop and state-feedback)",
+            key="options.scheme",
+        )
+
+
 def simulate_observer(
     plant: Plant,
     *,
@@ -738,6 +749,7 @@ def simulate_observer(
     and X - X_hat of two separately integrated states would stop at eps ||X||).
     ``coordinates="estimate"`` integrates the observer (obs) as written, driven by y and u; the
     two agree to rounding (``tests/simulate/test_observer.py``)."""
+    _require_fd(options, mode="observer")
     require_strict_feedforward(plant)
     _check_coordinates(coordinates)
     disc = discretise(plant, n_w=options.n_w, n_x=options.n_x)
@@ -792,6 +804,7 @@ def simulate_compensator(
 
     ``coordinates`` as in :func:`simulate_observer`.  The reported u includes the mass term of
     w_hat'(1) (through x_-(0)', e_-(0)', explicit in their ODE rows)."""
+    _require_fd(options, mode="compensator")
     require_compensator_form(plant)
     _check_coordinates(coordinates)
     disc = discretise(plant, n_w=options.n_w, n_x=options.n_x)
