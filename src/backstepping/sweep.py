@@ -572,7 +572,7 @@ def _compute(task: PointTask) -> PointResult:
             from .design.export import state_feedback_variables
 
             names = [x for x in spec.save.kernels if x in SAVE_CONTROLLER] + (list(GAINS_CONTROLLER) if spec.save.gains else [])
-            values.update(_saved(state_feedback_variables(design), names, stride))
+            values.update(_saved(state_feedback_variables(design, kernels_only=names), names, stride))
     if mu_o is not None:
         from .design.observer import design_observer
 

@@ -19,6 +19,7 @@ layout 1 (gains on the grid only) is read approximately (:func:`gains_from_desig
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -74,22 +75,26 @@ def _finite_or_nan(a: Any) -> np.ndarray:
     return np.where(np.isfinite(a), a, np.nan)
 
 
-def state_feedback_variables(design) -> dict[str, DesignVariable]:  # type: ignore[no-untyped-def]
+def state_feedback_variables(design, *, kernels_only: Collection[str] | None = None) -> dict[str, DesignVariable]:  # type: ignore[no-untyped-def]
     """P, P_I, F0_tilde, K, A0_tilde (and K_I where computed), N, Q, k_w, k_x on the design grid.
 
     k_x's (1 - zeta)^{-1/2} part (from Q(1, .)) is written as ``k_x_singular`` (constant matrix),
-    and k_x holds NaN at the singular end point zeta = 1, as the contract asks.
+    and k_x holds NaN at the singular end point zeta = 1, as the contract asks.  ``kernels_only``:
+    of the kernels (P .. Q) just those named, each sampled only if asked for (the gains always).
     """
     kernels: ControllerKernels = design.kernels
     z = kernels.grid
     Z, S = np.meshgrid(z, z, indexing="ij")
-    out = design_variables(kernels)
+    out = design_variables(kernels, only=kernels_only)
     lower = _kernel
     fn = _function
-    out["N"] = DesignVariable(values=lower(design.N(Z, S)), args=("z", "zeta"), domain="square",
-                              long_name="decoupling kernel N of (Ke:fs)")
-    Qv = _finite_or_nan(design.Q.Q(Z, S))
-    out["Q"] = DesignVariable(values=lower(Qv), args=("z", "zeta"), domain="lower", long_name="kernel Q of (app:k2)")
+    if kernels_only is None or "N" in kernels_only:
+        out["N"] = DesignVariable(values=lower(design.N(Z, S)), args=("z", "zeta"), domain="square",
+                                  long_name="decoupling kernel N of (Ke:fs)")
+    if kernels_only is None or "Q" in kernels_only:
+        Qv = _finite_or_nan(design.Q.Q(Z, S))
+        out["Q"] = DesignVariable(values=lower(Qv), args=("z", "zeta"), domain="lower",
+                                  long_name="kernel Q of (app:k2)")
     out["k_w"] = DesignVariable(values=fn(design.k_w.values), args=("zeta",), long_name="gain k_w of (sff1), (sfb2)")
     kx = design.k_x_on_grid()
     sing = design.k_x.singular if design.k_x.singular is not None else np.zeros(kx.shape[1:])

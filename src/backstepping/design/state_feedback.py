@@ -9,7 +9,7 @@ the gains of (sff1), (sfb2)) build on the result.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
@@ -45,9 +45,21 @@ class ControllerKernels:
     P: ParabolicKernel
     P_I: VolterraResolvent
     K: HyperbolicKernel
-    K_I: VolterraResolvent | None
     mu_max: float
     grid: np.ndarray = field(repr=False)
+    #: whether K has all n rows and K_I is available (``controller_kernels(inverse_hyperbolic=...)``)
+    inverse_hyperbolic: bool = False
+
+    @cached_property
+    def K_I(self) -> VolterraResolvent | None:
+        """The inverse kernel K_I of the reciprocity relation (None without ``inverse_hyperbolic``):
+        computed when first asked for (the design itself does not need it; the design file does)."""
+        if not self.inverse_hyperbolic:
+            return None
+        Z, S = np.meshgrid(self.grid, self.grid, indexing="ij")
+        vals = self.K.K(Z, S)
+        vals = np.where(np.isfinite(vals), vals, 0.0)
+        return volterra_resolvent(vals, kernel_error=self.K.diagnostics.error_estimate)
 
     @property
     def alpha_c(self) -> float:
@@ -102,34 +114,36 @@ def controller_kernels(plant: Plant, *, mu_c: float, n: int = 200, inverse_hyper
     P = solve_parabolic_kernel_for(plant, mu_c=mu_c, n=n)
     P_I = inverse_parabolic_kernel(P, n=n)
     K = solve_hyperbolic_kernel_for(plant, n=n, rows="all" if inverse_hyperbolic else "minus")
-    K_I = None
     z = np.linspace(0.0, 1.0, n + 1)
-    if inverse_hyperbolic:
-        Z, S = np.meshgrid(z, z, indexing="ij")
-        vals = K.K(Z, S)
-        vals = np.where(np.isfinite(vals), vals, 0.0)
-        K_I = volterra_resolvent(vals, kernel_error=K.diagnostics.error_estimate)
-    return ControllerKernels(plant=plant, mu_c=float(mu_c), n=n, P=P, P_I=P_I, K=K, K_I=K_I, mu_max=mm, grid=z)
+    return ControllerKernels(plant=plant, mu_c=float(mu_c), n=n, P=P, P_I=P_I, K=K, mu_max=mm, grid=z,
+                             inverse_hyperbolic=inverse_hyperbolic)
 
 
-def design_variables(kernels: ControllerKernels) -> dict[str, object]:
-    """The variables of the design file (``cli-and-results.md``) that stage 1 provides."""
+def design_variables(kernels: ControllerKernels, *, only: Collection[str] | None = None) -> dict[str, object]:
+    """The variables of the design file (``cli-and-results.md``) that stage 1 provides (``only``:
+    just those named, each sampled only if asked for)."""
     from ..results import DesignVariable
 
     z = kernels.grid
     Z, S = np.meshgrid(z, z, indexing="ij")
     lower = lambda a: np.moveaxis(np.asarray(a, dtype=float), (0, 1), (-2, -1))  # noqa: E731
     fn = lambda a: np.moveaxis(np.asarray(a, dtype=float), 0, -1)  # noqa: E731
-    out: dict[str, object] = {
-        "P": DesignVariable(values=lower(kernels.P.P(Z, S)), args=("z", "zeta"), domain="lower", long_name="parabolic kernel P of (bcoord)"),
-        "P_I": DesignVariable(values=lower(kernels.P_I(Z, S)), args=("z", "zeta"), domain="lower", long_name="inverse kernel P_I"),
-        "F0_tilde": DesignVariable(values=fn(kernels.P.F0_tilde(z)), args=("z",), domain="square", long_name="F~0 of (plantt)"),
-        "K": DesignVariable(values=lower(kernels.K.K(Z, S)), args=("z", "zeta"), domain="lower", long_name="hyperbolic kernel K of (bcoord)"),
-        "A0_tilde": DesignVariable(values=fn(kernels.K.A0_tilde(z)), args=("z",), domain="square", long_name="A~0 of (plantt)"),
+    make: dict[str, Callable[[], object]] = {
+        "P": lambda: DesignVariable(values=lower(kernels.P.P(Z, S)), args=("z", "zeta"), domain="lower",
+                                    long_name="parabolic kernel P of (bcoord)"),
+        "P_I": lambda: DesignVariable(values=lower(kernels.P_I(Z, S)), args=("z", "zeta"), domain="lower",
+                                      long_name="inverse kernel P_I"),
+        "F0_tilde": lambda: DesignVariable(values=fn(kernels.P.F0_tilde(z)), args=("z",), domain="square",
+                                           long_name="F~0 of (plantt)"),
+        "K": lambda: DesignVariable(values=lower(kernels.K.K(Z, S)), args=("z", "zeta"), domain="lower",
+                                    long_name="hyperbolic kernel K of (bcoord)"),
+        "A0_tilde": lambda: DesignVariable(values=fn(kernels.K.A0_tilde(z)), args=("z",), domain="square",
+                                           long_name="A~0 of (plantt)"),
     }
-    if kernels.K_I is not None:
-        out["K_I"] = DesignVariable(values=lower(kernels.K_I(Z, S)), args=("z", "zeta"), domain="lower", long_name="inverse kernel K_I")
-    return out
+    if kernels.inverse_hyperbolic:
+        make["K_I"] = lambda: DesignVariable(values=lower(kernels.K_I(Z, S)), args=("z", "zeta"),  # type: ignore[misc]
+                                             domain="lower", long_name="inverse kernel K_I")
+    return {k: f() for k, f in make.items() if only is None or k in only}
 
 
 # ----------------------------------------------------------------------------- stage 2
