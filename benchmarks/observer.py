@@ -1,6 +1,9 @@
-"""Observer design benchmark (issue 5): design time, peak memory and gain accuracy against N.
+"""Observer design benchmark (issues 5, 11): design time, stage times, peak memory and gain accuracy against N.
 
-Example 2, mu_o = 6 (and the state feedback, mu_c = 3, for the combined time).  Gain error:
+Example 2, mu_o = 6 (and the state feedback, mu_c = 3, for the combined time; example 1 is in
+strict feedback form only and has no observer, its state feedback is in ``benchmarks/design.py``).
+Times are the minimum of three runs (verification included), then one run under tracemalloc for
+the peak; the stage times are those of ``design.stage_seconds``.  Gain error:
 relative L1 error of L_w and of the bounded part of L against the design at N_ref = 400, the
 coefficient of L's z^{-1/2} term, and lambda_1 of the discretised error system (n_w = 24/48
 extrapolated, n_x = 96) against alpha_o.  Also times all of ``backstepping paper``.
@@ -52,22 +55,32 @@ def main() -> None:
     print(f"alpha_o = {ref.alpha_o:.6f}")
     print(f"{'N':>5} {'observer [s]':>12} {'+ controller [s]':>16} {'peak [MB]':>10} {'L_w rel L1':>11} "
           f"{'L rel L1':>9} {'sing. coef err':>14} {'lambda_1 rel err':>16}")
+    rows = []
     for n in (50, 100, 200):
+        t_obs = t_ctrl = np.inf
+        for _ in range(3):
+            t0 = time.perf_counter()
+            d = design_observer(plant, mu_o=6.0, n=n)
+            t_obs = min(t_obs, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            c = design_state_feedback(plant, mu_c=3.0, n=n)
+            t_ctrl = min(t_ctrl, time.perf_counter() - t0)
         tracemalloc.start()
-        t0 = time.perf_counter()
-        d = design_observer(plant, mu_o=6.0, n=n)
-        t_obs = time.perf_counter() - t0
+        design_observer(plant, mu_o=6.0, n=n)
         peak = tracemalloc.get_traced_memory()[1] / 2**20
         tracemalloc.stop()
-        t0 = time.perf_counter()
-        design_state_feedback(plant, mu_c=3.0, n=n)
-        t_both = t_obs + time.perf_counter() - t0
+        t_both = t_obs + t_ctrl
         e_lw = l1_rel(d.gains.L_w(z), Lw_ref, z)
         e_l = l1_rel(bounded(d.gains), L_ref, z)
         e_s = float(np.max(np.abs(d.gains.L_singular - ref.gains.L_singular)))
         lam = lambda_1(plant, d.gains)
         print(f"{n:5d} {t_obs:12.2f} {t_both:16.2f} {peak:10.1f} {e_lw:11.2e} {e_l:9.2e} {e_s:14.2e} "
               f"{abs(lam - ref.alpha_o) / abs(ref.alpha_o):16.2e}")
+        rows.append((n, d.stage_seconds, c.stage_seconds))
+    print("stage times [s] (observer | state feedback):")
+    for n, so, sc in rows:
+        fmt = lambda st: "  ".join(f"{k} {v:.3f}" for k, v in st.items())  # noqa: E731
+        print(f"  N = {n:3d}: {fmt(so)}\n           | {fmt(sc)}")
     from backstepping.paper import run_paper
 
     with tempfile.TemporaryDirectory() as tmp:
