@@ -45,7 +45,15 @@ def _image(ax: Axes, z: np.ndarray, t: np.ndarray, values: np.ndarray, title: st
     finite = values[np.isfinite(values)]
     vmax = float(np.max(np.abs(finite))) if finite.size else 1.0
     vmax = vmax if vmax > 0 else 1.0
-    mesh = ax.pcolormesh(z, t, values, shading="nearest", cmap="RdBu_r", vmin=-vmax, vmax=vmax, rasterized=True)
+    uniform = all(a.size > 1 and np.allclose(np.diff(a), (a[-1] - a[0]) / (a.size - 1), rtol=1e-9, atol=0.0)
+                  for a in (z, t))
+    if uniform:  # an image of cells centred on the nodes (as shading="nearest"), drawn ~10x faster
+        hz, ht = (z[-1] - z[0]) / (z.size - 1), (t[-1] - t[0]) / (t.size - 1)
+        mesh = ax.imshow(values, origin="lower", aspect="auto", interpolation="nearest", cmap="RdBu_r",
+                         vmin=-vmax, vmax=vmax,
+                         extent=(z[0] - hz / 2, z[-1] + hz / 2, t[0] - ht / 2, t[-1] + ht / 2))
+    else:
+        mesh = ax.pcolormesh(z, t, values, shading="nearest", cmap="RdBu_r", vmin=-vmax, vmax=vmax, rasterized=True)
     ax.set_title(title)
     ax.set_xlabel("z")
     ax.set_ylabel("t")
@@ -174,7 +182,7 @@ def plot_norms_against_rates(
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.12, right=0.97, bottom=0.12, top=0.92)  # fixed: tight_layout costs ~0.5 s
     buf = io.BytesIO()
     fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", dpi=120)
     data = buf.getvalue()
@@ -238,7 +246,8 @@ def plot_norm_panels(
         ax.legend(fontsize=8)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    # fixed margins (tight_layout costs ~0.5 s per figure)
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.12, top=0.86 if title else 0.92, wspace=0.22)
     buf = io.BytesIO()
     fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", dpi=120)
     data = buf.getvalue()
