@@ -677,12 +677,12 @@ def test_plot_simulation_formats(suffix: str, tmp_path: Path) -> None:
 
 def test_figure_panels() -> None:
     fig = plotting.figure_simulation(_fake_result())
-    images = [ax for ax in fig.axes if ax.collections and ax.get_xlabel() == "z"]
+    images = [ax for ax in fig.axes if (ax.collections or ax.images) and ax.get_xlabel() == "z"]
     assert len(images) == 2 + 4  # one per component of w and of x
     norm_axes = [ax for ax in fig.axes if ax.get_ylabel() == "norm"]
     assert len(norm_axes) == 1 and norm_axes[0].get_yscale() == "log"
     fig = plotting.figure_simulation(_fake_result(observer=True))
-    images = [ax for ax in fig.axes if ax.collections and ax.get_xlabel() == "z"]
+    images = [ax for ax in fig.axes if (ax.collections or ax.images) and ax.get_xlabel() == "z"]
     assert len(images) == 2 * (2 + 4)  # and the estimation errors
     assert len(fig.axes[-1].get_legend().get_texts()) == 2  # type: ignore[union-attr]
 
