@@ -6,10 +6,15 @@ BC x_-(1, 0+) = int k_w w_0 + int k_x x_0 != x_-(1, 0) launches a jump; it leave
 coordinates by t = D = 0.634, and the norm then decays like exp(-5.32 t) (4e-7 at t = 3).
 Error: max over the stored times (n_out = 301) of the relative error of the norm trajectory against
     R = N(256, 1/8192) + [N(256, 1/8192) - N(128, 1/8192)] / 3 + [N(128, 1/8192) - N(128, 1/4096)] / 3
-of the characteristic scheme (with n_w = 512 instead, R changes by 7e-8).  The largest errors sit at
-t = 0.35..0.38, while the jumps reflected into x_+ at z = 0 cross the domain.
+of the characteristic scheme (see docs/simulation-numerics.md for the checks of R: n_w = 512 and
+dt = 1/16384 in place of 256 and 1/8192 move it by less than the errors below).  The largest errors
+sit at t = 0.41..0.42 (the n_w part, x_+ fed by G_1[w] while the jump in w(1) diffuses) and at
+t = 3 (the decay rate).
 
-Run:  python benchmarks/simulate_closed_loop.py          (about 3 minutes; wall clock per run)
+Wall clock per run; the first run (numba loading its compiled step loop, about 0.5 s once per
+process) is not timed.  The machine is shared: figures vary by up to 2x with the load.
+
+Run:  OPENBLAS_NUM_THREADS=1 python benchmarks/simulate_closed_loop.py          (about 2 minutes)
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ def main() -> None:
     design = design_state_feedback(plant, mu_c=3.0, n=200)
     print(f"design (not counted): {time.perf_counter() - t0:.2f} s")
     k_w, k_x = design.k_w, design.k_x
+    run(plant, k_w, k_x, SimulationOptions(n_w=16, dt=1.0 / 256, scheme="characteristics"))  # numba warm-up
     n = {
         (nw, inv): run(plant, k_w, k_x, SimulationOptions(n_w=nw, dt=1.0 / inv, scheme="characteristics"))[0]
         for nw, inv in ((128, 4096), (128, 8192), (256, 8192))
@@ -56,7 +62,10 @@ def main() -> None:
         ("fd", 64, 256, 0.5 / 256 / LAM_MAX),
         ("characteristics", 64, 256, 1.0 / 1024),
         ("characteristics", 128, 256, 1.0 / 1024),
+        ("characteristics", 96, 256, 1.0 / 2048),
         ("characteristics", 128, 256, 1.0 / 2048),
+        ("characteristics", 160, 256, 1.0 / 2048),
+        ("characteristics", 192, 256, 1.0 / 2560),
         ("characteristics", 128, 256, 1.0 / 3072),
     ]
     late = round(0.6 / T_END * (ref.size - 1))

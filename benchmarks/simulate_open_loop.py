@@ -11,6 +11,9 @@ extrapolated in n_w and dt (both second order there):
 to 5e-7 at t = 3, and by 6e-4 at most, which is that run's own error: FD converges to R like
 1.5e-3, 1.0e-3, 6e-4 for n_x = 256, 512, 1024).  See docs/simulation-numerics.md.
 
+Wall clock per run; the first run (numba loading the compiled step loop of the characteristic
+scheme, once per process) is not timed.  The machine is shared: figures vary by up to 2x with the load.
+
 Run:  python benchmarks/simulate_open_loop.py            (about 2 minutes; wall clock per run)
       OPENBLAS_NUM_THREADS=1 python benchmarks/simulate_open_loop.py   (on a loaded machine)
 """
@@ -48,6 +51,7 @@ def reference(plant: Plant) -> np.ndarray:
 
 def main() -> None:
     plant = Plant.from_toml(ROOT / "examples" / "paper-example-1.toml").without("G3_2")
+    run(plant, SimulationOptions(n_w=16, dt=1.0 / 256, scheme="characteristics"))  # numba warm-up
     ref = reference(plant)
     print(f"{'scheme':>16} {'n_w':>5} {'n_x':>5} {'dt':>10} {'steps':>6} {'time [s]':>9} {'max rel. err':>12} {'at t':>5}")
     cases: list[tuple[str, int, int, float]] = [

@@ -21,7 +21,9 @@ from backstepping.simulate import (
 )
 from backstepping.simulate.characteristics import (
     characteristic_grid,
+    characteristic_system,
     hat_moments_on_nodes,
+    jump_nodes,
     simulate_characteristics,
     travel_time,
 )
@@ -217,3 +219,77 @@ def test_observer_modes_refuse_the_characteristic_scheme(mode: str) -> None:
             simulate_observer(plant, gains=None, t_end=0.1, options=options)  # type: ignore[arg-type]
         else:
             simulate_compensator(plant, gains=None, k_w=None, k_x=None, t_end=0.1, options=options)  # type: ignore[arg-type]
+
+
+# a jump leaves the inflow corner (1, 0) of x_- (x_-(1) = 0 against x_-(1, 0) = 1) and is reflected
+# at z = 0 into x_+ (Q_+ = 1, Q_- = 0); T_- = 1/1.7 is no multiple of dt, so the x_+ lattice is
+# shifted by the phase of T_- (0.588 dt)
+TRANSPORT_PLANT = """
+[parabolic]
+theta = ["1"]
+F = [["0"]]
+Q0 = [0]
+[hyperbolic]
+lambda = ["1.7", "-2.3"]
+Qplus = [[1]]
+Qminus = [[0]]
+[initial]
+w = ["0"]
+x = ["1", "1"]
+"""
+
+
+def test_a_reflected_jump_stays_on_the_nodes_and_its_norm_is_exact() -> None:
+    """Exact transport of a jump through the reflection at z = 0 (the x_+ lattice aligned with the
+    x_- outflow, its head node fed from a lattice node of x_-), the jump node carrying the mean of
+    the two sides, and the norm integrated with the one-sided values there: the norm of
+    ||x||^2 = (1 - 1.7 t)_+ + (1 for t < T_-, then (1 - 2.3 (t - T_-))_+) to rounding at every
+    stored time (the plain trapezoidal rule is off by (h_l + h_r) / 8 per jump), except at t = 0.6,
+    one step after the jump left x_-: it sits on the head node of x_+, next to the inflow node
+    x_+(0) = x_-(0), whose value the outflow interpolation of x_- has smeared (that cell, of width
+    lambda phi, is off once)."""
+    plant = loads_plant(TRANSPORT_PLANT)
+    run = simulate_characteristics(plant, t_end=1.2, dt=1 / 50, n_w=8, n_out=25)
+    t, T1 = run.t, 1 / 1.7
+    exact = np.clip(1 - 1.7 * t, 0, None) + np.where(t < T1, 1.0, np.clip(1 - 2.3 * (t - T1), 0, None))
+    sys_ = run.system
+    head = np.abs(t - 0.6) < 1e-9
+    np.testing.assert_allclose(run.norm[~head] ** 2, exact[~head], rtol=0, atol=1e-12)
+    assert abs(run.norm[head][0] ** 2 - exact[head][0]) < 2.3 * sys_.grids[1].phase
+    assert sys_.grids[1].phase == pytest.approx(np.ceil(50 * T1) / 50 - T1, abs=1e-12)
+    jumps = jump_nodes(sys_, t=t, corner=np.array([True]))
+    k = int(np.argmin(np.abs(t - 0.8)))  # the jump in x_+ at s = 0.8 - T_-
+    (node,) = np.nonzero(jumps[k])[0]
+    xp = sys_.component(run.X[k], 1)
+    i = node - sys_.offsets[1]
+    assert sys_.grids[1].s[i] == pytest.approx(0.8 - T1, abs=1e-12)
+    np.testing.assert_allclose([xp[i - 1], xp[i], xp[i + 1]], [0.0, 0.5, 1.0], atol=1e-13)
+    plain = np.sqrt(run.w**2 @ sys_.weights_w + run.X**2 @ sys_.weights_x)
+    assert np.abs(plain[k] ** 2 - exact[k]) > 1e-3  # without the one-sided values
+
+
+def test_compiled_loop_equals_the_numpy_loop(rng: np.random.Generator) -> None:
+    """The numba step loop (``compiled=True``, the default) against the numpy loop: the same
+    trajectories to rounding, in open loop with an input (every block of the exact-solution plant,
+    G1_4 as low-rank Volterra kernels) and in closed loop (random gains with singular parts)."""
+    plant, u0, _ = _exponential_solution()
+    kw = {"t_end": 0.5, "dt": 1 / 80, "n_w": 16, "n_out": 6, "u": lambda t: np.array([u0 * np.cos(3 * t)])}
+    a, b = (simulate_characteristics(plant, compiled=c, **kw) for c in (True, False))
+    np.testing.assert_allclose(a.X, b.X, rtol=0, atol=1e-12 * np.abs(b.X).max())
+    np.testing.assert_allclose(a.w, b.w, rtol=0, atol=1e-12 * np.abs(b.w).max())
+    sys_ = characteristic_system(plant, dt=1 / 80, n_w=16)
+    assert len(sys_.volterra) == 2  # G1_4: 0.3 exp(z) zeta and 0.2 (1 + zeta), rank 1 each
+    G = sys_.G_local.copy()
+    sw = sys_.grid_w.size
+    for j, i, U, V in sys_.volterra:
+        G[j * sw:(j + 1) * sw, i * sw:(i + 1) * sw] += sys_.grid_w.volterra(sys_.grid_w.nodes, U @ V.T)
+    np.testing.assert_allclose(G, sys_.Gmat, rtol=0, atol=1e-13 * np.abs(sys_.Gmat).max())
+    ex1 = _example_1()
+    zeta = np.linspace(0.0, 1.0, 41)
+    k_w = GainFunction(zeta, 0.3 * np.sin(np.pi * zeta)[:, None, None] * rng.normal(size=(1, 2, 2)))
+    k_x = GainFunction(zeta, 0.2 * np.cos(2 * zeta)[:, None, None] * rng.normal(size=(1, 2, 4)),
+                       singular=0.05 * rng.normal(size=(2, 4)))
+    kw = {"t_end": 0.5, "dt": 1 / 512, "n_w": 32, "n_out": 11, "k_w": k_w, "k_x": k_x}
+    a, b = (simulate_characteristics(ex1, compiled=c, **kw) for c in (True, False))
+    np.testing.assert_allclose(a.norm, b.norm, rtol=1e-12)
+    np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-12 * np.abs(b.u).max())
