@@ -560,3 +560,17 @@ def test_non_convergence_raises(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(hyp, "_krylov", lambda row, tol: (np.zeros(row.n_nodes), False, 0, 1.0))
     with pytest.raises(ConvergenceError, match="did not converge"):
         solve_hyperbolic_kernel(lam=LAM_GEN, A=A_GEN, Qplus=QP_GEN, n_minus=2, n=20, max_iter=2)
+
+
+def test_jump_line_level_inverts_zeta(example1: dict[int, HyperbolicKernel]) -> None:
+    """``JumpLine.level`` (the level s of the jump line at zeta, used by the gains' split rules)
+    is the inverse of ``JumpLine.zeta`` on the line's whole range."""
+    K = next(iter(example1.values()))
+    assert K.jump_lines
+    for jl in K.jump_lines:
+        zeta = np.linspace(0.0, jl.zeta_at_1, 201)
+        s = jl.level(zeta)
+        assert np.all((s >= zeta - 1e-14) & (s <= 1.0 + 1e-14))
+        np.testing.assert_allclose(jl.zeta(s), zeta, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(jl.level(jl.zeta(np.linspace(0.0, 1.0, 101))), np.linspace(0.0, 1.0, 101),
+                                   rtol=0, atol=1e-13)
