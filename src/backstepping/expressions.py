@@ -178,9 +178,15 @@ class Expression:
         if missing:
             raise TypeError(f"expression {self.source!r} needs {sorted(missing)}")
         env = {k: np.asarray(v, dtype=float) for k, v in values.items()}
-        shape = np.broadcast_shapes(*(a.shape for a in env.values())) if env else ()
+        if len(env) == 1:
+            shape = next(iter(env.values())).shape
+        else:
+            shape = np.broadcast_shapes(*(a.shape for a in env.values())) if env else ()
         with np.errstate(all="ignore"):
             out = self._eval(env)
+        if (type(out) is np.ndarray and out.dtype == np.float64 and out.shape == shape
+                and all(out is not a for a in env.values())):
+            return out  # a fresh array of the right shape (every operation allocates its result)
         return np.broadcast_to(np.asarray(out, dtype=float), shape).copy()
 
     @property
