@@ -108,11 +108,23 @@ def close_loop(disc: DiscretePlant, Kfb: sp.csr_matrix) -> tuple[sp.csr_matrix, 
     """(M, A) of the closed loop: the rows of (hyprfref3) become 0 = -x_-(1) + Kfb X."""
     m = disc.m
     xm1 = np.array([disc.x_index(j)[-1] for j in range(m)])
-    A = sp.lil_matrix(disc.A)
-    M = sp.lil_matrix(disc.M)
     Kd = Kfb.toarray()
-    for i, r in enumerate(xm1):
-        A[r, :] = Kd[i]
-        A[r, r] = A[r, r] - 1.0
-        M[r, :] = 0.0
-    return sp.csr_matrix(M), sp.csr_matrix(A)
+    Kd[np.arange(m), xm1] -= 1.0
+    ri, ci = np.nonzero(Kd)
+    new_rows = (xm1[ri], ci, Kd[ri, ci])  # the rows of (hyprfref3): -x_-(1) + Kfb X
+    return _replace_rows(disc.M, xm1, None), _replace_rows(disc.A, xm1, new_rows)
+
+
+def _replace_rows(S: sp.spmatrix, rows: np.ndarray,
+                  new: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> sp.csr_matrix:
+    """S with the given rows emptied (and filled with the COO triplets ``new``), in CSR arrays (a
+    LIL round trip costs ~20 ms per matrix; the stored entries are the same)."""
+    C = sp.csr_matrix(S)
+    r = np.repeat(np.arange(C.shape[0]), np.diff(C.indptr))
+    keep = ~np.isin(r, rows)
+    parts = [(r[keep], C.indices[keep], C.data[keep])] + ([new] if new is not None else [])
+    out = sp.csr_matrix((np.concatenate([p[2] for p in parts]),
+                         (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))),
+                        shape=C.shape)
+    out.sort_indices()
+    return out
