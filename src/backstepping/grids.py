@@ -80,19 +80,30 @@ class UniformGrid:
         on the nodes below p_k and on the last partial cell [z_L, p_k], where g(p_k, p_k) v(p_k)
         is replaced by linear interpolation of the nodal products.  O(h^2) for smooth g, v.
         """
-        p = np.asarray(points, dtype=float)
-        W = np.zeros((p.size, self.size))
+        p = np.ascontiguousarray(points, dtype=float).ravel()
+        # the weights depend on the points only: kept per grid object (a discretisation asks for
+        # the same points once per coupling entry)
+        cache: dict[bytes, np.ndarray] = self.__dict__.setdefault("_volterra_cache", {})
+        key = p.tobytes()
+        if key not in cache:
+            cache[key] = self._volterra_weights(p)
+        return cache[key] * kernel
+
+    def _volterra_weights(self, p: np.ndarray) -> np.ndarray:
+        """The weights of :meth:`volterra` without the kernel (read-only; vectorised over the points)."""
         h = self.h
-        for k, pk in enumerate(p):
-            L = min(int(np.floor(pk * self.n + 1e-12)), self.n)
-            if L >= 1:
-                W[k, : L + 1] += h
-                W[k, 0] -= 0.5 * h
-                W[k, L] -= 0.5 * h
-            r = pk - L * h
-            if r > 1e-14 and L < self.n:
-                s = r / h
-                # trapezoid on [z_L, p_k] with the product at p_k interpolated linearly
-                W[k, L] += 0.5 * r * (1.0 + (1.0 - s))
-                W[k, L + 1] += 0.5 * r * s
-        return W * kernel
+        k = np.arange(p.size)
+        L = np.minimum(np.floor(p * self.n + 1e-12).astype(int), self.n)
+        full = L >= 1
+        W = np.where(full[:, None] & (np.arange(self.size)[None, :] <= L[:, None]), h, 0.0)
+        W[full, 0] -= 0.5 * h
+        W[k[full], L[full]] -= 0.5 * h
+        r = p - L * h
+        part = (r > 1e-14) & (L < self.n)
+        kp, Lp, rp = k[part], L[part], r[part]
+        sp_ = rp / h
+        # trapezoid on [z_L, p_k] with the product at p_k interpolated linearly
+        W[kp, Lp] += 0.5 * rp * (1.0 + (1.0 - sp_))
+        W[kp, Lp + 1] += 0.5 * rp * sp_
+        W.setflags(write=False)
+        return W
