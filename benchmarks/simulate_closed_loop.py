@@ -15,6 +15,14 @@ Wall clock per run; the first run (numba loading its compiled step loop, about 0
 process) is not timed.  The machine is shared: figures vary by up to 2x with the load.
 
 Run:  OPENBLAS_NUM_THREADS=1 python benchmarks/simulate_closed_loop.py          (about 2 minutes)
+
+Measured with that command on the shared 2-core machine (load average 1.4-2.8; design 2.2 s):
+    fd               64  256 CFL 1      2.28 s  1.07e-03      characteristics  128 dt 1/2048  0.56 s  8.06e-05
+    fd               64  256 CFL 1/2    4.31 s  1.23e-03      characteristics  160 dt 1/2048  0.62 s  7.48e-05
+    characteristics  64 dt 1/1024       0.18 s  4.74e-04      characteristics  192 dt 1/2560  0.89 s  4.62e-05
+    characteristics 128 dt 1/1024       0.21 s  2.57e-04      characteristics  128 dt 1/3072  1.16 s  7.85e-05
+    characteristics  96 dt 1/2048       0.54 s  1.40e-04
+Target of item 4b (1e-4 in under 1 s): met, 8.1e-5 in 0.56 s (before: 1.7e-4 in 1.9 s).
 """
 
 from __future__ import annotations

@@ -16,6 +16,14 @@ scheme, once per process) is not timed.  The machine is shared: figures vary by 
 
 Run:  python benchmarks/simulate_open_loop.py            (about 2 minutes; wall clock per run)
       OPENBLAS_NUM_THREADS=1 python benchmarks/simulate_open_loop.py   (on a loaded machine)
+
+Measured with the second command on the shared 2-core machine (load average 1.4-2.8):
+    fd               32  128 CFL 1     0.45 s  3.60e-03      characteristics  32 dt 1/1024   0.14 s  2.23e-03
+    fd               64  256 CFL 2     1.15 s  2.85e-03      characteristics  64 dt 1/1024   0.18 s  6.66e-04
+    fd               64  256 CFL 1     2.40 s  1.87e-03      characteristics  64 dt 1/1536   0.28 s  4.39e-04
+    fd              128  512 CFL 1    12.1 s   1.22e-03      characteristics  64 dt 1/2048   0.44 s  5.85e-04
+                                                             characteristics 128 dt 1/4096   1.62 s  1.18e-04
+Target of item 4a (1e-3 in under 2 s): met, 4.4e-4 in 0.28 s.
 """
 
 from __future__ import annotations
