@@ -27,21 +27,17 @@ def upwind_derivative(n: int, h: float, *, inflow_at_one: bool) -> sp.csr_matrix
     """
     if n < 4:
         raise ValueError("the upwind-biased stencil needs at least 4 cells")
-    rows: list[int] = []
-    cols: list[int] = []
-    vals: list[float] = []
-
-    def put(k: int, offsets: tuple[int, ...], coeffs: tuple[float, ...]) -> None:
-        for o, c in zip(offsets, coeffs, strict=True):
-            rows.append(k)
-            cols.append(k + o)
-            vals.append(c / h)
-
     # stencils written for inflow at z = 1 (upwind side = larger k); mirrored below
-    put(0, (0, 1, 2, 3), (-11 / 6, 3.0, -3 / 2, 1 / 3))  # outflow: one-sided, third order
-    for k in range(1, n - 1):
-        put(k, (-1, 0, 1, 2), (-2 / 6, -3 / 6, 6 / 6, -1 / 6))
-    put(n - 1, (-1, 1), (-0.5, 0.5))  # next to the inflow node: central
+    k = np.arange(1, n - 1)
+    row_parts = [np.zeros(4, dtype=int), np.repeat(k, 4), np.full(2, n - 1)]
+    col_parts = [np.array([0, 1, 2, 3]),  # outflow: one-sided, third order
+            (k[:, None] + np.array([-1, 0, 1, 2])[None, :]).ravel(),  # interior: upwind-biased
+            np.array([n - 2, n])]  # next to the inflow node: central
+    coeff_parts = [np.array([-11 / 6, 3.0, -3 / 2, 1 / 3]),
+              np.tile(np.array([-2 / 6, -3 / 6, 6 / 6, -1 / 6]), k.size),
+              np.array([-0.5, 0.5])]
+    rows, cols = np.concatenate(row_parts), np.concatenate(col_parts)
+    vals = np.concatenate(coeff_parts) / h
     D = sp.csr_matrix((vals, (rows, cols)), shape=(n + 1, n + 1))
     if inflow_at_one:
         return D
