@@ -293,3 +293,20 @@ def test_compiled_loop_equals_the_numpy_loop(rng: np.random.Generator) -> None:
     a, b = (simulate_characteristics(ex1, compiled=c, **kw) for c in (True, False))
     np.testing.assert_allclose(a.norm, b.norm, rtol=1e-12)
     np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-12 * np.abs(b.u).max())
+
+
+def test_an_x_plus_corner_jump_keeps_its_lattice_at_phase_0() -> None:
+    """With x_+(0, 0) = 0 against Q_+ x_-(0, 0) = 1, a jump leaves the x_+ corner too: that lattice
+    keeps phase 0 (its jump on the nodes; the reflection of the x_- jump is then interpolated), and
+    the norm is exact while only the two corner jumps are in the domain (t < T_-), except in the
+    step after the x_+ jump has left at t = 1/2.3 (its outflow node interpolates across it)."""
+    plant = loads_plant(TRANSPORT_PLANT.replace('x = ["1", "1"]', 'x = ["1", "0"]'))
+    run = simulate_characteristics(plant, t_end=0.55, dt=1 / 50, n_w=8, n_out=12)
+    assert run.system.aligned == (None,) and run.system.grids[1].phase == 0.0
+    t = run.t
+    exact = np.clip(1 - 1.7 * t, 0, None) + np.minimum(2.3 * t, 1.0)
+    leaving = (t > 1 / 2.3) & (t <= 1 / 2.3 + run.dt)
+    assert leaving.sum() == 1
+    np.testing.assert_allclose(run.norm[~leaving] ** 2, exact[~leaving], rtol=0, atol=1e-12)
+    aligned = simulate_characteristics(loads_plant(TRANSPORT_PLANT), t_end=0.1, dt=1 / 50, n_w=8, n_out=2)
+    assert aligned.system.aligned == (0,)

@@ -194,6 +194,19 @@ def hat_moments_on_nodes(gain: GainFunction, nodes: np.ndarray) -> np.ndarray:
     return W
 
 
+def default_alignment(plant: Plant, *, corner: np.ndarray) -> tuple[int | None, ...]:
+    """For every x_+ component k, the x_- component its lattice is aligned with: among the x_- with
+    a jump at their inflow corner (``corner[:n_-]``), the one with the largest |Q_+[k, i]| (its
+    reflection is then exact); None (phase 0) where there is none, or where x_+ component k has a
+    corner jump of its own (``corner[n_- + k]``: that jump then starts on the lattice)."""
+    m = plant.n_minus
+    out: list[int | None] = []
+    for k in range(plant.n_plus):
+        row = np.abs(plant.Qplus[k]) * np.asarray(corner[:m], dtype=bool) if m else np.zeros(0)
+        out.append(int(np.argmax(row)) if row.size and row.max() > 0.0 and not corner[m + k] else None)
+    return tuple(out)
+
+
 def _low_rank(K: np.ndarray, *, tol: float = 1e-13) -> tuple[np.ndarray, np.ndarray] | None:
     """(U, V) with K = U V^T to ``tol`` max|K| (truncated SVD), or None where the rank exceeds a
     quarter of the size (a dense block is then cheaper)."""
@@ -262,6 +275,8 @@ class CharacteristicSystem:
     outflow_minus: np.ndarray  # indices of x_-(0)
     input_rows: sp.csr_matrix | None  # closed loop: u = U (w, x) (the plant's input that acts)
     feedback_x: np.ndarray | None = None
+    #: per x_+ component, the x_- component its lattice is aligned with (None: phase 0)
+    aligned: tuple[int | None, ...] = ()
 
     def step_matrix(self) -> sp.csr_matrix:
         """The full matrix of one hyperbolic step (the dense feedback rows included)."""
@@ -358,11 +373,14 @@ def require_supported(plant: Plant, *, closed_loop: bool) -> None:
 
 
 def characteristic_system(
-    plant: Plant, *, dt: float, n_w: int, k_w: GainFunction | None = None, k_x: GainFunction | None = None
+    plant: Plant, *, dt: float, n_w: int, k_w: GainFunction | None = None, k_x: GainFunction | None = None,
+    aligned: tuple[int | None, ...] | None = None,
 ) -> CharacteristicSystem:
     """Assemble the operators of (plant) for one step dt: characteristic grids for (hypsys), P1 FEM
     on n_w cells for (parasys); with ``k_w``, ``k_x`` the actuated boundary condition (hyprfref3) is
-    closed by the state feedback (sff1), (sfb2): x_-(1) = int k_w w + int k_x x + u."""
+    closed by the state feedback (sff1), (sfb2): x_-(1) = int k_w w + int k_x x + u.
+    ``aligned[k]``: the x_- component whose outflow the lattice of x_+ component k is aligned with
+    (None: phase 0, the lattice starts at its inflow); default: the largest |Q_+[k, :]| entry."""
     closed = k_w is not None
     if closed != (k_x is not None):
         raise ValueError("give both k_w and k_x, or neither")
@@ -379,11 +397,12 @@ def characteristic_system(
     # x_+: the lattice phase of the x_- component reflected into it at z = 0 (Bcp) (its largest
     # |Q_+| entry), so that the jump lines launched at the inflow corner (1, 0) of x_- stay on nodes
     # through the reflection (the head node is then fed from a lattice node of x_-, see the rows below)
+    if aligned is None:
+        aligned = default_alignment(plant, corner=np.arange(n) < m)  # jumps at the x_- corners only
     phases = []
     for k in range(p_):
-        row = np.abs(plant.Qplus[k]) if m else np.zeros(0)
-        if row.size and row.max() > 0.0:
-            T = minus[int(np.argmax(row))].transit
+        if aligned[k] is not None:
+            T = minus[int(aligned[k])].transit
             phi = float(np.ceil(T / dt - 1e-9) * dt - T)
             phases.append(phi if phi > 1e-6 * dt else 0.0)
         else:
@@ -607,7 +626,7 @@ def characteristic_system(
         Gmat=Gmat, G_local=G_local, volterra=tuple(low_rank), Eg=Eg, P0=P0, F0=F0, F1=F1, Cw0=sp.csr_matrix(Cw0), Hx=sp.csr_matrix(Hx), Cw=sp.csr_matrix(Cw),
         Bu=sp.csr_matrix(Bu),
         Hb=sp.csr_matrix(Hb), weights_w=th_w, weights_x=weights_x, inflow_minus=xm1, outflow_minus=xm0,
-        input_rows=input_rows, feedback_x=feedback_x,
+        input_rows=input_rows, feedback_x=feedback_x, aligned=tuple(aligned),
     )
 
 
@@ -836,31 +855,42 @@ def simulate_characteristics(
     if t_end <= 0:
         raise ValueError("t_end must be positive")
     n_int, per_out, h = _steps(t_end=t_end, dt=dt, n_out=n_out)
-    sys_ = characteristic_system(plant, dt=h, n_w=n_w, k_w=k_w, k_x=k_x)
     m = plant.n_minus
-    factors = sys_.factors()
-    lu_x = sys_.solver(factors=factors)
-    with np.errstate(under="ignore"):
-        first = _coupling(sys_, lu_x, 1.0)
-        bdf2 = _coupling(sys_, lu_x, 2.0 / 3.0)
 
     def uu(t: float) -> np.ndarray:
         return np.zeros(m) if u is None else np.asarray(u(t), dtype=float).reshape(m)
 
-    gw = sys_.grid_w
-    w = plant.initial_w(gw.nodes).reshape(-1).astype(float)
-    X = np.concatenate([plant.initial_x(g.z)[j] for j, g in enumerate(sys_.grids)]).astype(float)
     # consistent initial state: the boundary conditions at t = 0 (beta, then the inflow nodes).
     # Where the initial data violate a boundary condition at an inflow corner, a jump leaves it
     # along the characteristic through the corner node: that node carries the mean of the two
     # one-sided values (so the piecewise-linear representation centres the jump on its
     # characteristic: second order for every integral over it); the output at t = 0 is the given
-    # initial state.
-    inflow = sys_.offsets[:-1]
-    X_given = X.copy()
-    X, w = _consistent(sys_, X, w, uu(0.0))
-    X_out0, X_cons = X.copy(), X.copy()
+    # initial state.  A corner jump: the given data violate the BC by more than 1e-3 of the
+    # state's size (compatible data leave the discrete BC's quadrature residual, O(h^2); a jump
+    # below the threshold would cost at most h 1e-6 / 8 of the norm).  The x_+ lattices are then
+    # aligned with the jumps (:func:`default_alignment`); a system assembled for another alignment
+    # is assembled again.
+    sys_ = characteristic_system(plant, dt=h, n_w=n_w, k_w=k_w, k_x=k_x)
+    for attempt in range(3):
+        gw = sys_.grid_w
+        inflow = sys_.offsets[:-1]
+        w = plant.initial_w(gw.nodes).reshape(-1).astype(float)
+        X_given = np.concatenate([plant.initial_x(g.z)[j] for j, g in enumerate(sys_.grids)]).astype(float)
+        X_cons, w = _consistent(sys_, X_given, w, uu(0.0))
+        scale = max(float(np.abs(X_cons).max()), float(np.abs(X_given).max()), 1e-300)
+        corner = np.abs(X_cons[inflow] - X_given[inflow]) > 1e-3 * scale
+        aligned = default_alignment(plant, corner=corner)
+        if aligned == sys_.aligned or attempt == 2:
+            break
+        sys_ = characteristic_system(plant, dt=h, n_w=n_w, k_w=k_w, k_x=k_x, aligned=aligned)
+    factors = sys_.factors()
+    lu_x = sys_.solver(factors=factors)
+    with np.errstate(under="ignore"):
+        first = _coupling(sys_, lu_x, 1.0)
+        bdf2 = _coupling(sys_, lu_x, 2.0 / 3.0)
+    X_out0 = X_cons.copy()
     X_out0[inflow] = X_given[inflow]
+    X = X_cons.copy()
     X[inflow] = 0.5 * (X[inflow] + X_given[inflow])
     t_out = np.linspace(0.0, t_end, n_int + 1)
     W_out = np.empty((n_int + 1, w.size))
@@ -868,11 +898,6 @@ def simulate_characteristics(
     W_out[0], X_out[0] = w, X_out0
     MH = [cp.Minv @ sys_.Hb.toarray() for cp in (first, bdf2)]
     total = n_int * per_out
-    # a corner jump: the given data violate the BC at (1, 0) by more than 1e-3 of the state's size
-    # (compatible data leave the discrete BC's quadrature residual, O(h^2); a jump below the
-    # threshold would cost at most h 1e-6 / 8 of the norm)
-    scale = max(float(np.abs(X_cons).max()), float(np.abs(X_given).max()), 1e-300)
-    corner = np.abs(X_cons[inflow[:m]] - X_given[inflow[:m]]) > 1e-3 * scale
     if compiled:
         _compiled_loop(sys_, first=first, bdf2=bdf2, MH=MH, w=w, X=X, W_out=W_out, X_out=X_out, per_out=per_out,
                        factors=factors, u_steps=np.array([uu(k * h) for k in range(1, total + 1)]).reshape(total, m)
@@ -1006,27 +1031,31 @@ def _rhs_operator(sys_: CharacteristicSystem) -> sp.csr_matrix:
 
 def jump_lines(sys_: CharacteristicSystem, *, corner: np.ndarray) -> list[tuple[int, float]]:
     """The known jump lines (component j, launch time t0; the line is s_j = t - t0): from the inflow
-    corner (1, 0) of every x_- component i with ``corner[i]``, and their reflections at z = 0 at
-    t0 = T_i into the x_+ components k with Q_+[k, i] != 0 (Bcp)."""
+    corner of every component j with ``corner[j]`` (length n, or n_- for the x_- corners only),
+    and the reflections at z = 0 at t0 = T_i of those of x_- into the x_+ components k with
+    Q_+[k, i] != 0 (Bcp)."""
     plant = sys_.plant
     m = plant.n_minus
+    corner = np.asarray(corner, dtype=bool)
     lines: list[tuple[int, float]] = []
-    for i in np.nonzero(np.asarray(corner, dtype=bool))[0]:
-        lines.append((int(i), 0.0))
-        for k in range(plant.n_plus):
-            if plant.Qplus[k, i] != 0.0:
-                lines.append((m + k, sys_.grids[i].transit))
+    for j in np.nonzero(corner)[0]:
+        lines.append((int(j), 0.0))
+        if j < m:
+            for k in range(plant.n_plus):
+                if plant.Qplus[k, j] != 0.0:
+                    lines.append((m + k, sys_.grids[j].transit))
     return lines
 
 
 def jump_nodes(sys_: CharacteristicSystem, *, t: np.ndarray, corner: np.ndarray) -> np.ndarray:
     """(nt, Nx) booleans: the nodes on which a jump line sits at the times ``t``.
 
-    The jump lines are known: one leaves the inflow corner (1, 0) of every x_- component i with
-    ``corner[i]`` (the initial data violate its boundary condition there) along s = t, and is
-    reflected at z = 0 at t = T_i into every x_+ component k with Q_+[k, i] != 0 (Bcp), along
-    s = t - T_i.  A line sits on a node where its travel time is a node's (to 1e-6 dt): always on
-    the lattice of x_-, and in x_+ on the lattice aligned with i (:func:`characteristic_system`)."""
+    The jump lines are known (:func:`jump_lines`): one leaves the inflow corner of every component
+    j with ``corner[j]`` (the initial data violate its boundary condition there) along s = t, and
+    one of x_- is reflected at z = 0 at t = T_i into every x_+ component k with Q_+[k, i] != 0
+    (Bcp), along s = t - T_i.  A line sits on a node where its travel time is a node's (to 1e-6
+    dt): always on the lattice of x_-, and in x_+ on the lattice aligned with i, or (phase 0) on
+    the one that starts at its own corner jump (:func:`default_alignment`)."""
     dt = sys_.dt
     out = np.zeros((np.size(t), sys_.n_x_total), dtype=bool)
     for j, t0 in jump_lines(sys_, corner=corner):
