@@ -24,7 +24,17 @@ def target_eigenvalues(plant: Plant, *, count: int = 6, n_cheb: int = 64) -> np.
 
     Chebyshev collocation of theta_i(z) v'' = mu v with v'(0) = 0, v(1) = 0 for each i (boundary
     rows removed), converged to rounding for the smooth theta of a plant file at n_cheb = 64.
+    The result is kept on the plant object (a frozen value; the design, its check and a study's
+    draw ask for it several times).
     """
+    cache: dict[tuple[int, int], np.ndarray] = plant.__dict__.setdefault("_target_eigenvalues", {})
+    key = (int(count), int(n_cheb))
+    if key not in cache:
+        cache[key] = _target_eigenvalues(plant, count=count, n_cheb=n_cheb)
+    return cache[key].copy()
+
+
+def _target_eigenvalues(plant: Plant, *, count: int, n_cheb: int) -> np.ndarray:
     g = chebyshev_grid(n_cheb)
     z, D = g.z, g.D
     D2 = D @ D
