@@ -759,7 +759,25 @@ def _tasks(spec: SweepSpec, skip: np.ndarray) -> Iterator[PointTask]:
                         parameters=params, mu_c=mu_c, mu_o=mu_o, random_seed=seed, spec=spec)
 
 
-def _write_point(g: Any, res: PointResult, run: int) -> None:
+class _Arrays:
+    """The store's arrays, each opened once (opening one reads its metadata from the store: twice
+    per variable and point, that was 40 % of a point's write)."""
+
+    def __init__(self, g: Any) -> None:
+        self.g = g
+        self.names = set(g.array_keys())
+        self._open: dict[str, Any] = {}
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.names
+
+    def __getitem__(self, name: str) -> Any:
+        if name not in self._open:
+            self._open[name] = self.g[name]
+        return self._open[name]
+
+
+def _write_point(g: _Arrays, res: PointResult, run: int) -> None:
     """One point's result: every variable's chunk, then its status (last: the point is in the store
     once its status is set)."""
     idx = res.index
@@ -877,13 +895,14 @@ def run_sweep(
         total = int(done.size)
         skipped = int(done.sum())
         tasks = list(_tasks(spec, done))
+        arrays = _Arrays(g)
         count = skipped
         if progress is not None:
             progress(count, total)
         n_workers = 0
         if tasks and workers == 0 and scheduler is None:
             for t in tasks:
-                _write_point(g, compute_point(t), run)
+                _write_point(arrays, compute_point(t), run)
                 count += 1
                 if progress is not None:
                     progress(count, total)
@@ -896,7 +915,7 @@ def run_sweep(
                 futures = client.map(compute_point, tasks, pure=False)
                 for fut in as_completed(futures):
                     res = fut.result()
-                    _write_point(g, res, run)
+                    _write_point(arrays, res, run)
                     fut.release()
                     count += 1
                     if progress is not None:
