@@ -847,9 +847,15 @@ def _client(*, workers: int | None, scheduler: str | None) -> tuple[Any, Any, in
             raise SweepSpecError(f"--scheduler {scheduler}: cannot connect to a dask.distributed scheduler there "
                                  f"({exc})") from None
         return client, None, len(client.scheduler_info().get("workers", {}))
+    import dask
+
     n = workers if workers is not None else (os.cpu_count() or 1)
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                           silence_logs=logging.ERROR)
+    # the workers' statistical profiler (a dashboard feature) samples the task thread's stack every
+    # 10 ms: for a study's many short numpy-bound tasks it cost ~10 % of the wall time (measured:
+    # 200 random plants on 2 workers, 53.8 -> 48.2 s)
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               silence_logs=logging.ERROR)
     return Client(cluster), cluster, n
 
 
