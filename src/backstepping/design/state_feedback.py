@@ -56,10 +56,17 @@ class ControllerKernels:
         computed when first asked for (the design itself does not need it; the design file does)."""
         if not self.inverse_hyperbolic:
             return None
-        Z, S = np.meshgrid(self.grid, self.grid, indexing="ij")
-        vals = self.K.K(Z, S)
-        vals = np.where(np.isfinite(vals), vals, 0.0)
+        vals = np.where(np.isfinite(self.K_on_grid), self.K_on_grid, 0.0)
         return volterra_resolvent(vals, kernel_error=self.K.diagnostics.error_estimate)
+
+    @cached_property
+    def K_on_grid(self) -> np.ndarray:
+        """K (its computed rows) on the design grid: (N+1, N+1, rows, n), NaN for zeta > z; on a jump
+        line the value from below.  Sampled once for every consumer (the design, K_I, the design file)."""
+        Z, S = np.meshgrid(self.grid, self.grid, indexing="ij")
+        out = self.K.K(Z, S)
+        out.setflags(write=False)
+        return out
 
     @property
     def alpha_c(self) -> float:
@@ -80,10 +87,7 @@ class ControllerKernels:
     @cached_property
     def _K_samples(self) -> np.ndarray:
         """^-K on the design grid with zeros for zeta > z (evaluated once: the design needs it twice)."""
-        z = self.grid
-        Z, S = np.meshgrid(z, z, indexing="ij")
-        m = self.plant.n_minus
-        out = np.nan_to_num(self.K.K(Z, S)[:, :, :m])
+        out = np.nan_to_num(self.K_on_grid[:, :, : self.plant.n_minus])
         out.setflags(write=False)
         return out
 
@@ -135,7 +139,7 @@ def design_variables(kernels: ControllerKernels, *, only: Collection[str] | None
                                       long_name="inverse kernel P_I"),
         "F0_tilde": lambda: DesignVariable(values=fn(kernels.P.F0_tilde(z)), args=("z",), domain="square",
                                            long_name="F~0 of (plantt)"),
-        "K": lambda: DesignVariable(values=lower(kernels.K.K(Z, S)), args=("z", "zeta"), domain="lower",
+        "K": lambda: DesignVariable(values=lower(kernels.K_on_grid), args=("z", "zeta"), domain="lower",
                                     long_name="hyperbolic kernel K of (bcoord)"),
         "A0_tilde": lambda: DesignVariable(values=fn(kernels.K.A0_tilde(z)), args=("z",), domain="square",
                                            long_name="A~0 of (plantt)"),

@@ -75,6 +75,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 import scipy.sparse as sp
 
+from ..grids import gauss_legendre
 from ._base import ConvergenceError, SolverDiagnostics
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -170,7 +171,7 @@ def _lam_values(f: Callable[..., np.ndarray], s: np.ndarray) -> np.ndarray:
 def _transit(f: Callable[..., np.ndarray]) -> _Hermite:
     """Phi(s) = int_0^s dsigma / lambda(sigma), composite 6-point Gauss-Legendre, Hermite table."""
     s = np.linspace(0.0, 1.0, _TABLE + 1)
-    xg, wg = np.polynomial.legendre.leggauss(6)
+    xg, wg = gauss_legendre(6)
     H = 1.0 / _TABLE
     pts = s[:-1, None] + 0.5 * H * (xg[None, :] + 1.0)
     inc = (wg[None, :] / _lam_values(f, pts.ravel()).reshape(pts.shape)).sum(axis=1) * 0.5 * H
