@@ -34,7 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..plant import Plant
-from .feedback import GainFunction, feedback_matrix
+from .feedback import GainFunction, feedback_matrix, replace_rows
 from .hyperbolic import upwind_derivative
 from .integrate import consistent_initial_state, integrate_dae, pure_algebraic_rows
 from .loop import SimulationOptions, SimulationResult, _default_dt
@@ -138,11 +138,12 @@ def perturbed_loop(
     delay = float(perturbation.delay)
     if delay == 0.0:
         # rows (hyprfref3): M_row X' = A_row X + g u_c  =>  (M_row - g C_M) X' = (A_row + g C_A) X
-        A = sp.lil_matrix(true.A)
-        M = sp.lil_matrix(true.M)
-        A[xm1] = sp.lil_matrix(sp.csr_matrix(true.A[xm1]) + g * C_A)
-        M[xm1] = sp.lil_matrix(sp.csr_matrix(true.M[xm1]) - g * C_M)
-        A, M = sp.csr_matrix(A), sp.csr_matrix(M)
+        def rows_of(R: sp.spmatrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            c = sp.coo_matrix(R)
+            return xm1[c.row], c.col, c.data
+
+        A = replace_rows(true.A, xm1, rows_of(sp.csr_matrix(true.A[xm1]) + g * C_A))
+        M = replace_rows(true.M, xm1, rows_of(sp.csr_matrix(true.M[xm1]) - g * C_M))
         # drop the explicit zeros the exact cancellation leaves (the rows become pure algebraic)
         A.eliminate_zeros()
         M.data[np.abs(M.data) < 1e-300] = 0.0

@@ -112,10 +112,10 @@ def close_loop(disc: DiscretePlant, Kfb: sp.csr_matrix) -> tuple[sp.csr_matrix, 
     Kd[np.arange(m), xm1] -= 1.0
     ri, ci = np.nonzero(Kd)
     new_rows = (xm1[ri], ci, Kd[ri, ci])  # the rows of (hyprfref3): -x_-(1) + Kfb X
-    return _replace_rows(disc.M, xm1, None), _replace_rows(disc.A, xm1, new_rows)
+    return replace_rows(disc.M, xm1, None), replace_rows(disc.A, xm1, new_rows)
 
 
-def _replace_rows(S: sp.spmatrix, rows: np.ndarray,
+def replace_rows(S: sp.spmatrix, rows: np.ndarray,
                   new: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> sp.csr_matrix:
     """S with the given rows emptied (and filled with the COO triplets ``new``), in CSR arrays (a
     LIL round trip costs ~20 ms per matrix; the stored entries are the same)."""
