@@ -759,27 +759,10 @@ def _tasks(spec: SweepSpec, skip: np.ndarray) -> Iterator[PointTask]:
                         parameters=params, mu_c=mu_c, mu_o=mu_o, random_seed=seed, spec=spec)
 
 
-class _Arrays:
-    """The store's arrays, each opened once (opening one reads its metadata from the store: twice
-    per variable and point, that was 40 % of a point's write)."""
-
-    def __init__(self, g: Any) -> None:
-        self.g = g
-        self.names = set(g.array_keys())
-        self._open: dict[str, Any] = {}
-
-    def __contains__(self, name: str) -> bool:
-        return name in self.names
-
-    def __getitem__(self, name: str) -> Any:
-        if name not in self._open:
-            self._open[name] = self.g[name]
-        return self._open[name]
-
-
-def _write_point(g: _Arrays, res: PointResult, run: int) -> None:
+def _write_point(g: Mapping[str, Any], res: PointResult, run: int) -> None:
     """One point's result: every variable's chunk, then its status (last: the point is in the store
-    once its status is set)."""
+    once its status is set).  ``g``: the store's arrays by name, opened once per run (opening one
+    reads its metadata: twice per variable and point, that was 40 % of a point's write)."""
     idx = res.index
     for name, value in res.values.items():
         if name not in g:
@@ -901,7 +884,7 @@ def run_sweep(
         total = int(done.size)
         skipped = int(done.sum())
         tasks = list(_tasks(spec, done))
-        arrays = _Arrays(g)
+        arrays = {name: g[name] for name in g.array_keys()}
         count = skipped
         if progress is not None:
             progress(count, total)
