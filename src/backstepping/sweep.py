@@ -759,28 +759,46 @@ def _tasks(spec: SweepSpec, skip: np.ndarray) -> Iterator[PointTask]:
                         parameters=params, mu_c=mu_c, mu_o=mu_o, random_seed=seed, spec=spec)
 
 
-def _write_point(g: Mapping[str, Any], res: PointResult, run: int) -> None:
-    """One point's result: every variable's chunk, then its status (last: the point is in the store
-    once its status is set).  ``g``: the store's arrays by name, opened once per run (opening one
-    reads its metadata: twice per variable and point, that was 40 % of a point's write)."""
-    idx = res.index
-    for name, value in res.values.items():
-        if name not in g:
-            continue
-        arr = g[name]
-        target_shape = arr.shape[len(idx):]
-        a = np.asarray(value)
-        if arr.dtype.kind in "fc" or str(arr.dtype).startswith("float"):
-            a = np.asarray(value, dtype=float)
-            if a.shape != target_shape:  # padding (random plants of smaller sizes)
-                full = np.full(target_shape, np.nan)
-                full[tuple(slice(0, s) for s in a.shape)] = a
-                a = full
-            arr[idx] = a
-        else:
-            arr[idx] = str(value)
-    g["run"][idx] = float(run)
-    g["status"][idx] = res.status
+def _encoded(arr: Any, value: Any, points: int) -> Any:
+    """``value`` as it is stored in ``arr`` at one point (``points``: the number of point
+    dimensions): floats padded with NaN to the array's trailing shape (random plants of smaller
+    sizes), everything else as a string."""
+    if arr.dtype.kind in "fc" or str(arr.dtype).startswith("float"):
+        a = np.asarray(value, dtype=float)
+        shape = tuple(arr.shape[points:])
+        if a.shape != shape:
+            full = np.full(shape, np.nan)
+            full[tuple(slice(0, s) for s in a.shape)] = a
+            a = full
+        return a
+    return str(value)
+
+
+def _write_points(g: Mapping[str, Any], results: Sequence[PointResult], run: int) -> None:
+    """Points' results: every variable's chunk of every point, then their statuses (last: a point is
+    in the store once its status is set, so a kill between the two leaves it to be computed again).
+    ``g``: the store's arrays by name, opened once per run (opening one reads its metadata).
+
+    The chunks are written concurrently, in two requests to zarr's I/O loop (one per step): written
+    one by one, each waited for zarr's loop (~1.5 ms a chunk, 18 chunks a point: 20 ms per point in
+    the client, which shares the cores with the workers)."""
+    import asyncio
+
+    from zarr.core.sync import sync
+
+    def step(pairs: list[tuple[Any, tuple[int, ...], Any]]) -> None:
+        async def go() -> None:
+            await asyncio.gather(*(arr.async_array.setitem(idx, value) for arr, idx, value in pairs))
+        sync(go())
+
+    values = []
+    for res in results:
+        for name, value in res.values.items():
+            if name in g:
+                arr = g[name]
+                values.append((arr, res.index, _encoded(arr, value, len(res.index))))
+    step(values)
+    step([pair for res in results for pair in ((g["run"], res.index, float(run)), (g["status"], res.index, res.status))])
 
 
 # ------------------------------------------------------------------------------ running
@@ -836,7 +854,15 @@ def _client(*, workers: int | None, scheduler: str | None) -> tuple[Any, Any, in
     # the workers' statistical profiler (a dashboard feature) samples the task thread's stack every
     # 10 ms: for a study's many short numpy-bound tasks it cost ~10 % of the wall time (measured:
     # 200 random plants on 2 workers, 53.8 -> 48.2 s)
-    with dask.config.set({"distributed.worker.profile.enabled": False}):
+    # dask's nannies set MALLOC_TRIM_THRESHOLD_ = 65536 in their workers (to hand freed memory back
+    # to the OS).  Setting it switches off glibc's dynamic mmap threshold, so every numpy array over
+    # 128 kB is mmap'ed and unmapped afresh, its pages faulted in again: a study's point then took
+    # 0.273 s instead of 0.222 s (random plants at n = 30, in one process with and without the
+    # variable; 5.5 s against 0.9 s of system time per 100 points).  The workers of a study are
+    # short-lived and small (tens of MB), so the local cluster's workers keep glibc's default.
+    environ = {k: v for k, v in dict(dask.config.get("distributed.nanny.pre-spawn-environ", {})).items()
+               if k != "MALLOC_TRIM_THRESHOLD_"}
+    with dask.config.set({"distributed.worker.profile.enabled": False, "distributed.nanny.pre-spawn-environ": environ}):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
                                silence_logs=logging.ERROR)
     return Client(cluster), cluster, n
@@ -891,7 +917,7 @@ def run_sweep(
         n_workers = 0
         if tasks and workers == 0 and scheduler is None:
             for t in tasks:
-                _write_point(arrays, compute_point(t), run)
+                _write_points(arrays, [compute_point(t)], run)
                 count += 1
                 if progress is not None:
                     progress(count, total)
@@ -902,11 +928,12 @@ def run_sweep(
             connected = None
             try:
                 futures = client.map(compute_point, tasks, pure=False)
-                for fut in as_completed(futures):
-                    res = fut.result()
-                    _write_point(arrays, res, run)
-                    fut.release()
-                    count += 1
+                # the points finished since the last write, written together
+                for batch in as_completed(futures, with_results=True).batches():
+                    _write_points(arrays, [res for _, res in batch], run)
+                    for fut, _ in batch:
+                        fut.release()
+                    count += len(batch)
                     if progress is not None:
                         progress(count, total)
             finally:
