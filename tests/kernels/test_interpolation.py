@@ -61,3 +61,21 @@ def test_random_plants_with_kinks(seed: int) -> None:
     K = solve_hyperbolic_kernel_for(rp.plant, n=30, rows="all")
     assert any(ent.breaks for ents in K._entries for ent in ents)  # the kink branches are reached
     assert _compare(K, np.random.default_rng(seed)) >= 25
+
+
+@pytest.mark.parametrize("name", ["paper-example-1.toml", "paper-example-2.toml"])
+def test_transit_tables_equal_numpy(name: str) -> None:
+    """``_Hermite.__call__`` and ``inv`` (compiled) equal ``call_numpy`` and ``inv_numpy`` to the
+    bit, over and beyond the range, on the transit maps and their differences (the increasing and
+    the decreasing ones)."""
+    K = solve_hyperbolic_kernel_for(Plant.from_toml(EXAMPLES / name), n=20, rows="all")
+    rng = np.random.default_rng(5)
+    s = np.concatenate([rng.random(2000), np.linspace(-0.1, 1.1, 241), [0.0, 1.0, 0.5]])
+    tables = list(K._transit) + [H._difference(a, b) for a in K._transit for b in K._transit if a is not b]
+    for tab in tables:
+        assert np.array_equal(tab(s), tab.call_numpy(s))
+        assert np.array_equal(tab(s.reshape(3, -1)), tab.call_numpy(s.reshape(3, -1)))
+        lo, hi = sorted((tab.v[0], tab.v[-1]))
+        y = np.concatenate([lo + (hi - lo) * rng.random(2000), np.linspace(lo - 0.1, hi + 0.1, 241), tab.v[::97]])
+        assert np.array_equal(tab.inv(y), tab.inv_numpy(y))
+        assert tab.inv(float(y[0])).shape == ()

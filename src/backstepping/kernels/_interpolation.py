@@ -185,3 +185,75 @@ def point_weights(ux: np.ndarray, uy: np.ndarray, piece: np.ndarray, sides: np.n
             acc += wx[r] * (kd * diag_value[k])
         const[q] = acc
     return cols, w, const
+
+
+# ------------------------------------------------------------------------------------------------
+# the transit-time tables (hyperbolic._Hermite): values and inverses, point by point
+# ------------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, inline="always")
+def _hermite_at(v: np.ndarray, d: np.ndarray, H: float, idx: int, t: float) -> float:  # pragma: no cover
+    """``hyperbolic._Hermite._eval`` at one point (the same operations in the same order)."""
+    t2 = t * t
+    t3 = t2 * t
+    h00 = 2 * t3 - 3 * t2 + 1
+    h10 = t3 - 2 * t2 + t
+    h01 = -2 * t3 + 3 * t2
+    h11 = t3 - t2
+    return h00 * v[idx] + h10 * H * d[idx] + h01 * v[idx + 1] + h11 * H * d[idx + 1]
+
+
+@njit(cache=True, inline="always")
+def _hermite_slope(v: np.ndarray, d: np.ndarray, H: float, idx: int, t: float) -> float:  # pragma: no cover
+    """``hyperbolic._Hermite._deval`` at one point."""
+    t2 = t * t
+    g00 = (6 * t2 - 6 * t) / H
+    g10 = 3 * t2 - 4 * t + 1
+    g01 = (-6 * t2 + 6 * t) / H
+    g11 = 3 * t2 - 2 * t
+    return g00 * v[idx] + g10 * d[idx] + g01 * v[idx + 1] + g11 * d[idx + 1]
+
+
+@njit(cache=True, error_model="numpy")
+def hermite_values(v: np.ndarray, d: np.ndarray, s: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """The cubic Hermite table (values v, derivatives d on a uniform grid of [0, 1]) at the points
+    s (flat), as ``hyperbolic._Hermite.__call___numpy``."""
+    n = v.shape[0] - 1
+    H = 1.0 / n
+    out = np.empty(s.shape[0])
+    for q in range(s.shape[0]):
+        t = min(max(s[q], 0.0), 1.0) * n
+        idx = min(int(t), n - 1)
+        out[q] = _hermite_at(v, d, H, idx, t - idx)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def hermite_inverse(v: np.ndarray, d: np.ndarray, inc: np.ndarray, sign: float, y: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """The s in [0, 1] with f(s) = y (flat; clipped to the range) for the monotone table (v, d),
+    ``inc = sign v`` increasing: ``hyperbolic._Hermite.inv_numpy`` point by point (a cell by
+    bisection, the linear guess, six Newton steps clipped to the cell)."""
+    n = v.shape[0] - 1
+    H = 1.0 / n
+    out = np.empty(y.shape[0])
+    for q in range(y.shape[0]):
+        yi = min(max(sign * y[q], inc[0]), inc[n])
+        # searchsorted(inc, yi, side="right") - 1, clipped to 0..n-1
+        a, b = 0, n + 1
+        while a < b:
+            mid = (a + b) // 2
+            if inc[mid] <= yi:
+                a = mid + 1
+            else:
+                b = mid
+        idx = min(max(a - 1, 0), n - 1)
+        lo, hi = inc[idx], inc[idx + 1]
+        t = (yi - lo) / (hi - lo)
+        target = sign * yi
+        for _ in range(6):
+            fval = _hermite_at(v, d, H, idx, t) - target
+            der = _hermite_slope(v, d, H, idx, t) * H
+            t = min(max(t - fval / der, 0.0), 1.0)
+        out[q] = (idx + t) * H
+    return out

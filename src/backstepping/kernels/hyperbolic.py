@@ -127,6 +127,14 @@ class _Hermite:
         return idx, t - idx
 
     def __call__(self, s: np.ndarray | float) -> np.ndarray:
+        """The table at s (compiled: ``_interpolation.hermite_values``; ``call_numpy`` is the
+        reference it is tested against)."""
+        from ._interpolation import hermite_values
+
+        s = np.asarray(s, dtype=float)
+        return hermite_values(self.v, self.d, s.ravel()).reshape(s.shape)
+
+    def call_numpy(self, s: np.ndarray | float) -> np.ndarray:
         idx, t = self._cell(np.asarray(s, dtype=float))
         return self._eval(idx, t)
 
@@ -150,7 +158,15 @@ class _Hermite:
         return g00 * self.v[idx] + g10 * self.d[idx] + g01 * self.v[idx + 1] + g11 * self.d[idx + 1]
 
     def inv(self, y: np.ndarray | float) -> np.ndarray:
-        """The s in [0, 1] with f(s) = y (clipped to the range)."""
+        """The s in [0, 1] with f(s) = y (clipped to the range; compiled:
+        ``_interpolation.hermite_inverse``, the same steps as ``inv_numpy``)."""
+        from ._interpolation import hermite_inverse
+
+        y = np.asarray(y, dtype=float)
+        return hermite_inverse(self.v, self.d, self._inc, self.sign, y.ravel()).reshape(y.shape)
+
+    def inv_numpy(self, y: np.ndarray | float) -> np.ndarray:
+        """``inv`` in numpy (the reference of ``tests/kernels/test_interpolation.py``)."""
         y = np.asarray(y, dtype=float)
         yi = np.clip(self.sign * y, self._inc[0], self._inc[-1])
         idx = np.clip(np.searchsorted(self._inc, yi, side="right") - 1, 0, self.n - 1)
