@@ -79,3 +79,38 @@ def test_transit_tables_equal_numpy(name: str) -> None:
         y = np.concatenate([lo + (hi - lo) * rng.random(2000), np.linspace(lo - 0.1, hi + 0.1, 241), tab.v[::97]])
         assert np.array_equal(tab.inv(y), tab.inv_numpy(y))
         assert tab.inv(float(y[0])).shape == ()
+
+
+def test_chebfun_equals_numpy_chebyshev() -> None:
+    """``_base.Chebfun`` (compiled Clenshaw) evaluates to the bit as numpy's ``Chebyshev``, for
+    every coefficient count (1, 2 and more), on other domains, for its derivatives and integrals,
+    and at scalars (a float) and arrays of any shape."""
+    from numpy.polynomial import Chebyshev
+
+    from backstepping.kernels._base import Chebfun, chebfun
+
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.random(500), np.linspace(-0.2, 1.2, 70)])
+    for count in (1, 2, 3, 17, 200):
+        c = rng.standard_normal(count)
+        for domain in ([0.0, 1.0], [-0.3, 2.5]):
+            f, g = Chebfun(c, domain=domain), Chebyshev(c, domain=domain)
+            assert np.array_equal(f(x), g(x))
+            assert np.array_equal(f(x.reshape(-1, 19)), g(x.reshape(-1, 19)))
+            assert f(0.37) == g(0.37) and np.ndim(f(0.37)) == 0
+            assert np.array_equal(f.deriv()(x), g.deriv()(x)) and isinstance(f.deriv(), Chebfun)
+            assert np.array_equal(f.integ()(x), g.integ()(x))
+    theta = chebfun(lambda z: 1.0 + 0.5 * np.sin(3 * z))
+    assert isinstance(theta, Chebfun)
+    assert np.array_equal(theta(x), Chebyshev(theta.coef, domain=theta.domain)(x))
+
+
+def test_lagrange_weights_equal_numpy() -> None:
+    """``hyperbolic._lagrange`` (compiled) equals ``_lagrange_numpy`` to the bit, with masked
+    abscissae (short stencils) among the rows."""
+    rng = np.random.default_rng(9)
+    absc = np.sort(rng.random((400, 4)), axis=1) + np.arange(4)[None, :]
+    u = absc[:, 0] + 3 * rng.random(400)
+    valid = rng.random((400, 4)) < 0.8
+    valid[:, 0] = True
+    assert np.array_equal(H._lagrange(absc, u, valid), H._lagrange_numpy(absc, u, valid))

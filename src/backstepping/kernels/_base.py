@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.polynomial import Chebyshev
 
-__all__ = ["ConvergenceError", "SolverDiagnostics", "as_scalar_function", "chebfun"]
+__all__ = ["Chebfun", "ConvergenceError", "SolverDiagnostics", "as_scalar_function", "chebfun"]
 
 
 class ConvergenceError(RuntimeError):
@@ -45,6 +45,24 @@ def as_scalar_function(f: Callable[..., np.ndarray] | float) -> Callable[[np.nda
     return lambda z: np.full(np.shape(z), v)
 
 
+class Chebfun(Chebyshev):
+    """A :class:`numpy.polynomial.Chebyshev` series whose evaluation at float arrays is compiled
+    (``_interpolation.chebyshev_values``: numpy's Clenshaw recurrence point by point, bit-identical
+    to ``Chebyshev.__call__``, ``tests/kernels/test_interpolation.py``).  Its derivatives and
+    integrals are Chebfuns too (numpy builds them with ``self.__class__``)."""
+
+    def __call__(self, arg):  # type: ignore[no-untyped-def]
+        x = np.asarray(arg)
+        if x.dtype != np.float64 or self.coef.ndim != 1 or self.coef.dtype != np.float64:
+            return super().__call__(arg)
+        from ._interpolation import chebyshev_values
+
+        off, scl = self.mapparms()
+        y = off + scl * x
+        out = chebyshev_values(self.coef, np.ascontiguousarray(y).ravel()).reshape(y.shape)
+        return out[()] if out.ndim == 0 else out
+
+
 def chebfun(f: Callable[[np.ndarray], np.ndarray], *, max_degree: int = 1024, domain: tuple[float, float] = (0.0, 1.0)) -> Chebyshev:
     """Chebyshev interpolant of a smooth function on [0, 1], degree chosen adaptively.
 
@@ -65,5 +83,5 @@ def chebfun(f: Callable[[np.ndarray], np.ndarray], *, max_degree: int = 1024, do
         if float(np.max(np.abs(c[-(npt // 4):]))) <= 4e-14 * scale or deg >= max_degree:
             big = np.nonzero(np.abs(c) > 1e-16 * scale)[0]
             c = c[: (big[-1] + 1 if len(big) else 1)]
-            return Chebyshev(c, domain=list(domain))
+            return Chebfun(c, domain=list(domain))
         deg *= 2

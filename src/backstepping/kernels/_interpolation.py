@@ -257,3 +257,47 @@ def hermite_inverse(v: np.ndarray, d: np.ndarray, inc: np.ndarray, sign: float, 
             t = min(max(t - fval / der, 0.0), 1.0)
         out[q] = (idx + t) * H
     return out
+
+
+# ------------------------------------------------------------------------------------------------
+# Chebyshev series (kernels._base.chebfun): Clenshaw's recurrence, point by point
+# ------------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def chebyshev_values(c: np.ndarray, x: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """sum_k c_k T_k(x) at the points x (flat, in the window [-1, 1]): ``numpy.polynomial.
+    chebyshev.chebval``'s recurrence, the same operations in the same order, point by point
+    (numpy's loops over the coefficients with one temporary array per step: ~40 us a call for
+    the short arrays of the kernel solvers)."""
+    n = c.shape[0]
+    out = np.empty(x.shape[0])
+    for q in range(x.shape[0]):
+        xq = x[q]
+        if n == 1:
+            c0 = c[0]
+            c1 = 0.0
+        elif n == 2:
+            c0 = c[0]
+            c1 = c[1]
+        else:
+            x2 = 2 * xq
+            c0 = c[n - 2]
+            c1 = c[n - 1]
+            for i in range(3, n + 1):
+                tmp = c0
+                c0 = c[n - i] - c1
+                c1 = tmp + c1 * x2
+        out[q] = c0 + c1 * xq
+    return out
+
+
+@njit(cache=True)
+def lagrange_rows(absc: np.ndarray, u: np.ndarray, valid: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """``hyperbolic._lagrange_numpy`` row by row: the weights of the Lagrange interpolant through
+    the valid abscissae of each row, at that row's u (0 where not valid)."""
+    n, p = absc.shape
+    w = np.empty((n, p))
+    for q in range(n):
+        _lagrange_into(absc[q], u[q], valid[q], w[q])
+    return w

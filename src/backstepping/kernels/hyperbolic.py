@@ -206,7 +206,17 @@ def _difference(a: _Hermite, b: _Hermite) -> _Hermite:
 
 
 def _lagrange(absc: np.ndarray, u: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Weights of the Lagrange interpolant through the valid abscissae (rows), evaluated at u."""
+    """Weights of the Lagrange interpolant through the valid abscissae (rows), evaluated at u
+    (compiled: ``_interpolation.lagrange_rows``, bit-identical to ``_lagrange_numpy``)."""
+    from ._interpolation import lagrange_rows
+
+    absc = np.asarray(absc, dtype=float)
+    u = np.broadcast_to(np.asarray(u, dtype=float), absc.shape[:1])
+    return lagrange_rows(np.ascontiguousarray(absc), np.ascontiguousarray(u), np.ascontiguousarray(valid, dtype=np.bool_))
+
+
+def _lagrange_numpy(absc: np.ndarray, u: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``_lagrange`` in numpy (the reference of ``tests/kernels/test_interpolation.py``)."""
     n, p = absc.shape
     w = np.ones((n, p))
     for r in range(p):
