@@ -157,6 +157,28 @@ def test_random_plants_saved_kernels_padded(tmp_path: Path) -> None:
         assert m + p <= 3
 
 
+@pytest.mark.parametrize("data", [
+    {"random_plants": {"count": 3, "seed": 3, "max_n_minus": 2, "max_n_plus": 1}, "n": 20, "verify": False,
+     "save": {"kernels": ["K"], "gains": True, "grid": 11}},
+    {"plant": str(PAR), "mu_c": [1.0, 2.0], "n": 20, "verify": False, "grid": {"theta1": [0.5, 2.0]}},
+    {"plant": str(PAR), "mu_c": 2.0, "n": 20, "monte_carlo": {"samples": 1, "seed": 7, "c": {"normal": [0.75, 0.05]}}},
+])
+def test_dataset_from_memory_equals_the_store(tmp_path: Path, data: dict) -> None:
+    """A study computed in one run returns its Dataset from the points' results in memory (not
+    read back chunk by chunk): it equals the store read back, variable by variable, with its
+    attributes (random plants with padding, a grid with a refused point, a one-sample Monte Carlo
+    whose drawn coefficient has the chunks of a point variable)."""
+    from backstepping.sweep import _load
+
+    res = run_sweep(parse_spec(data), out=tmp_path / "s.zarr", workers=0)
+    back = _load(tmp_path / "s.zarr")
+    assert res.skipped == 0 and res.computed > 0
+    assert list(res.dataset.data_vars) == list(back.data_vars)
+    assert res.dataset.identical(back)
+    for name in back.variables:
+        assert res.dataset[name].dtype == back[name].dtype, name
+
+
 @pytest.mark.parametrize(
     ("data", "says"),
     [

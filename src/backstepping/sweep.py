@@ -824,10 +824,39 @@ def _open_group(path: Path) -> Any:
     return zarr.open_group(str(path), mode="r+")
 
 
-def _load(path: Path) -> Any:
+def _load(path: Path, *, fresh: Sequence[PointResult] | None = None, run: int = 0) -> Any:
+    """The store as an in-memory Dataset.  ``fresh``: every point's result, all computed in this
+    run (``run``): the point variables are then filled from them, as ``_write_points`` stored them,
+    instead of read back chunk by chunk (one chunk per point and variable: 18 000 chunks, ~6 s, for
+    1000 random plants; ``tests/test_sweep.py`` checks that the two Datasets are equal)."""
     import xarray as xr
 
-    ds = xr.open_zarr(str(path), consolidated=False).load()
+    ds = xr.open_zarr(str(path), consolidated=False, chunks=None)
+    if fresh is None:
+        ds = ds.load()
+    else:
+        ds = ds.copy()
+        points = len(fresh[0].index) if fresh else 0
+        produced = {"status", "run"}.union(*(res.values.keys() for res in fresh))
+        for name in list(ds.data_vars):
+            var = ds[name].variable
+            if not points or name not in produced or tuple(var.encoding.get("chunks", ()))[:points] != (1,) * points:
+                ds[name] = var.load()
+                continue
+            if var.dtype.kind == "f":
+                data = np.full(var.shape, np.nan, dtype=var.dtype)
+            else:
+                data = np.full(var.shape, "", dtype=var.dtype)
+            for res in fresh:
+                if name == "status":
+                    data[res.index] = res.status
+                elif name == "run":
+                    data[res.index] = float(run)
+                elif name in res.values:
+                    data[res.index] = _encoded(var, res.values[name], points)
+            ds[name] = var.copy(data=data)
+        for name in list(ds.coords):
+            ds.coords[name] = ds.coords[name].variable.load()
     for name in ("status", "plant"):
         if name in ds:
             ds[name] = ds[name].astype(object)
@@ -912,12 +941,15 @@ def run_sweep(
         tasks = list(_tasks(spec, done))
         arrays = {name: g[name] for name in g.array_keys()}
         count = skipped
+        fresh: list[PointResult] = []
         if progress is not None:
             progress(count, total)
         n_workers = 0
         if tasks and workers == 0 and scheduler is None:
             for t in tasks:
-                _write_points(arrays, [compute_point(t)], run)
+                res = compute_point(t)
+                _write_points(arrays, [res], run)
+                fresh.append(res)
                 count += 1
                 if progress is not None:
                     progress(count, total)
@@ -930,7 +962,9 @@ def run_sweep(
                 futures = client.map(compute_point, tasks, pure=False)
                 # the points finished since the last write, written together
                 for batch in as_completed(futures, with_results=True).batches():
-                    _write_points(arrays, [res for _, res in batch], run)
+                    results = [res for _, res in batch]
+                    _write_points(arrays, results, run)
+                    fresh.extend(results)
                     for fut, _ in batch:
                         fut.release()
                     count += len(batch)
@@ -941,7 +975,7 @@ def run_sweep(
                 if cluster is not None:
                     cluster.close()
         g.attrs["complete"] = 1
-        ds = _load(staging)
+        ds = _load(staging, fresh=fresh if skipped == 0 else None, run=run)
         if target.suffix == ".nc":
             from .io import atomic_write
 
