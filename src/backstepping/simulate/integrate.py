@@ -16,7 +16,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 __all__ = [
-    "IntegrationResult", "integrate_dae", "consistent_initial_state", "pure_algebraic_rows", "GAMMA", "forcing_times"]
+    "IntegrationResult", "factorise", "integrate_dae", "consistent_initial_state", "pure_algebraic_rows", "GAMMA", "forcing_times"]
 
 GAMMA = 1.0 - 1.0 / np.sqrt(2.0)
 
@@ -78,7 +78,7 @@ def integrate_dae(
     M = sp.csc_matrix(M)
     A = sp.csr_matrix(A)
     if block_split is None:
-        lu = spla.splu(sp.csc_matrix(M - g * h * A), permc_spec="COLAMD")
+        lu = factorise(sp.csc_matrix(M - g * h * A))
         solve, nnz = lu.solve, lu.L.nnz + lu.U.nnz
     else:
         solve, nnz = _block_solver(sp.csr_matrix(M - g * h * A), block_split)
@@ -103,6 +103,29 @@ def integrate_dae(
             if progress is not None:
                 progress(step / total)
     return IntegrationResult(t=t_out, X=X_out, dt=h, steps=total, factorisation_nnz=nnz)
+
+
+#: the other column ordering is taken only where its factors have at most this share of COLAMD's
+#: entries (a clear gain; elsewhere the factors, and so the rounding, stay as they were)
+ORDERING_GAIN = 0.5
+
+
+def factorise(S: sp.csc_matrix) -> spla.SuperLU:
+    """Sparse LU of a step matrix, with the sparser of two column orderings: COLAMD, or minimum
+    degree on S^T + S where COLAMD's factors have over twice as many entries.
+
+    Why: the rows of a feedback law u = int k w + int k x (or of an output injection) are dense,
+    and COLAMD orders for S^T S, in which a dense row couples every column.  Measured on example
+    2's compensator (the plant and estimate block, 870 unknowns, two dense rows): COLAMD 291 135
+    entries and 0.254 ms per solve, minimum degree on S^T + S 13 979 and 0.070 ms; the simulation
+    solves ~9 000 times.  Example 1's closed loop (67 147 against 58 216) keeps COLAMD.  The choice
+    depends only on S (no timing), so a run is reproducible."""
+    lu = spla.splu(S, permc_spec="COLAMD")
+    if lu.L.nnz + lu.U.nnz > 4 * S.nnz:
+        other = spla.splu(S, permc_spec="MMD_AT_PLUS_A")
+        if other.L.nnz + other.U.nnz <= ORDERING_GAIN * (lu.L.nnz + lu.U.nnz):
+            return other
+    return lu
 
 
 def _steps(*, t_end: float, dt: float, n_out: int) -> tuple[int, int, float]:
@@ -131,8 +154,8 @@ def _block_solver(S: sp.csr_matrix, split: int) -> tuple[Callable[[np.ndarray], 
     s = split
     if S[s:, :s].nnz:
         raise ValueError("the system is not block upper triangular (the trailing rows depend on the leading unknowns)")
-    lu_e = spla.splu(sp.csc_matrix(S[s:, s:]), permc_spec="COLAMD")
-    lu_x = spla.splu(sp.csc_matrix(S[:s, :s]), permc_spec="COLAMD")
+    lu_e = factorise(sp.csc_matrix(S[s:, s:]))
+    lu_x = factorise(sp.csc_matrix(S[:s, :s]))
     S_xe = sp.csr_matrix(S[:s, s:])
 
     def solve(b: np.ndarray) -> np.ndarray:
