@@ -72,3 +72,25 @@ def test_paper_report_has_the_numbers_of_example_2(paper: PaperResults) -> None:
     for timing in ("design_time_c_2_s", "design_time_o_s", "simulation_time_2_s"):
         assert f"{paper.numbers[timing]:.2f} s" in report
     assert "fig5-norms.png" in report
+
+
+def test_paper_in_two_processes_equals_one_after_the_other(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """``paper`` runs example 1 in a second process while this one runs example 2 (where there
+    are two cores); the report, every number but the timings and the verifications are those of
+    the two run one after the other in this process, to the bit."""
+    grids = dict(n=40, n_w=16, n_x=64, t_end=2.0, t_end_2=2.0)
+    both = run_paper(tmp_path / "both", parallel=True, **grids)
+    one = run_paper(tmp_path / "one", parallel=False, **grids)
+
+    def untimed(text: str) -> str:
+        return re.sub(r"\d+\.\d+ s\b", "T s", text)
+
+    assert untimed((tmp_path / "both" / "report.md").read_text()) == untimed((tmp_path / "one" / "report.md").read_text())
+    assert list(both.numbers) == list(one.numbers)
+    for key, value in one.numbers.items():
+        if not key.endswith("_s"):
+            assert both.numbers[key] == value, key
+    assert list(both.verifications) == list(one.verifications)
+    for key, v in one.verifications.items():
+        assert both.verifications[key].relative_error == v.relative_error  # type: ignore[attr-defined]
+    assert sorted(p.name for p in (tmp_path / "both").iterdir()) == sorted(p.name for p in (tmp_path / "one").iterdir())

@@ -18,11 +18,13 @@ transport time D and reported next to the predicted ones in ``report.md``.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -217,21 +219,36 @@ def _example_2(res: PaperResults, *, say: Callable[[str], None], n: int, n_w: in
 
 def run_paper(out: Path, *, progress: Callable[[str], None] | None = None, n: int = 200,
               n_w: int = 48, n_x: int = 192, t_end: float = 3.0, t_end_2: float = 3.0,
-              examples: tuple[int, ...] = (1, 2)) -> PaperResults:
+              examples: tuple[int, ...] = (1, 2), parallel: bool | None = None) -> PaperResults:
     """Design and simulate the examples of Section VI (``examples``) and write their figures and
     ``report.md`` into ``out``: example 1 (state feedback, mu_c = 3, to ``t_end``; Fig. 4) and
     example 2 (state feedback mu_c = 3, observer mu_o = 6, compensator to ``t_end_2``; Fig. 5).
-    ``n`` is the kernel grid of the designs, ``n_w``, ``n_x`` the simulation grids."""
+    ``n`` is the kernel grid of the designs, ``n_w``, ``n_x`` the simulation grids.
+
+    ``parallel`` (default: where both examples run and the machine has two cores or more): example
+    1 runs in a second process (:func:`_in_process`) while this one runs example 2; the two share
+    nothing, so the report is the same as run one after the other (``tests/test_paper.py``), and
+    BLAS runs one thread per process meanwhile.  Measured (2 cores): 10.3 s one after the other
+    (example 1 4.5 s, example 2 5.4 s, ``docs/performance.md``)."""
     say = progress or (lambda s: None)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     res = PaperResults(out=out)
     res.lines += ["# backstepping paper: Section VI reproduced", ""]
     started = time.perf_counter()
-    if 1 in examples:
-        _example_1(res, say=say, n=n, n_w=n_w, n_x=n_x, t_end=t_end)
-    if 2 in examples:
-        _example_2(res, say=say, n=n, n_w=n_w, n_x=n_x, t_end=t_end_2)
+    if parallel is None:
+        parallel = set(examples) == {1, 2} and (os.cpu_count() or 1) >= 2
+    if parallel and set(examples) == {1, 2}:
+        first, second = _both_examples(out, say=say, n=n, n_w=n_w, n_x=n_x, t_end=t_end, t_end_2=t_end_2)
+        for part in (first, second):
+            res.lines += part.lines
+            res.numbers.update(part.numbers)
+            res.verifications.update(part.verifications)
+    else:
+        if 1 in examples:
+            _example_1(res, say=say, n=n, n_w=n_w, n_x=n_x, t_end=t_end)
+        if 2 in examples:
+            _example_2(res, say=say, n=n, n_w=n_w, n_x=n_x, t_end=t_end_2)
     res.numbers["total_time_s"] = time.perf_counter() - started
     res.lines += [f"Total: {res.numbers['total_time_s']:.1f} s.", ""]
     from .io import atomic_write
@@ -239,3 +256,55 @@ def run_paper(out: Path, *, progress: Callable[[str], None] | None = None, n: in
     text = "\n".join(res.lines) + "\n"
     atomic_write(out / "report.md", lambda p: p.write_text(text, encoding="utf-8"))
     return res
+
+
+#: the progress queue of a second process of :func:`_both_examples` (set by its initializer)
+_CHILD_QUEUE: Any = None
+
+
+def _child_init(queue: Any) -> None:
+    """A second process of ``paper``: its progress goes to ``queue``, its BLAS runs one thread."""
+    global _CHILD_QUEUE
+    _CHILD_QUEUE = queue
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
+
+
+def _in_process(out: Path, n: int, n_w: int, n_x: int, t_end: float) -> PaperResults:
+    """Example 1 in the second process of :func:`_both_examples`."""
+    res = PaperResults(out=out)
+    _example_1(res, say=_CHILD_QUEUE.put, n=n, n_w=n_w, n_x=n_x, t_end=t_end)
+    return res
+
+
+def _both_examples(out: Path, *, say: Callable[[str], None], n: int, n_w: int, n_x: int, t_end: float,
+                   t_end_2: float) -> tuple[PaperResults, PaperResults]:
+    """Example 1 in a second process (spawned: nothing of this one is shared), example 2 here;
+    the second process's progress lines are passed on to ``say`` as they come."""
+    import multiprocessing
+    import threading
+    from concurrent.futures import ProcessPoolExecutor
+
+    from threadpoolctl import threadpool_limits
+
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.SimpleQueue()
+
+    def relay() -> None:
+        while (msg := queue.get()) is not None:
+            say(msg)
+
+    relay_thread = threading.Thread(target=relay, name="backstepping-paper-progress", daemon=True)
+    relay_thread.start()
+    second = PaperResults(out=out)
+    try:
+        with ProcessPoolExecutor(max_workers=1, mp_context=ctx, initializer=_child_init, initargs=(queue,)) as pool:
+            job = pool.submit(_in_process, out, n, n_w, n_x, t_end)
+            with threadpool_limits(limits=1):
+                _example_2(second, say=say, n=n, n_w=n_w, n_x=n_x, t_end=t_end_2)
+            first = job.result()
+    finally:
+        queue.put(None)
+        relay_thread.join(timeout=5.0)
+    return first, second
