@@ -346,14 +346,74 @@ def _unstable_2x0():  # type: ignore[no-untyped-def]
 
 def test_a_wrong_observer_is_flagged_by_its_own_check() -> None:
     plant, mu_o = _unstable_2x0()
-    v = design_observer(plant, mu_o=mu_o, n=80, refine=0).verification
+    d = design_observer(plant, mu_o=mu_o, n=80, refine=0)
+    v = d.verification
     assert not v.passed and v.rightmost[0].real > 0.0, v.summary()
+    # the likely cause is named: its cascade kernel's weakly singular term (growth 13.7 measured)
+    assert float(np.max(d.Q.singular_growth)) > 13.0
+    assert "ill-conditioned: the (1 - zeta)^(-1/2) term of (app:k2o)" in v.summary()
 
 
 @pytest.mark.xfail(strict=True, reason="open (issue 9): the observer of this 2x0 plant gives an unstable error system")
 def test_observer_of_the_unstable_2x0_plant_is_right() -> None:
     plant, mu_o = _unstable_2x0()
     assert design_observer(plant, mu_o=mu_o, n=80, refine=0).verification.passed
+
+
+def _scalar_plant(g32: float, h33: float):  # type: ignore[no-untyped-def]
+    """n_- = 1, n_+ = 0 with w'(1) in x(1) (G_3^2) and int x in w(1) (H_3^3): the smallest
+    plant of the ill-conditioned observers (docs/methods-observer.md section 8)."""
+    plant = loads_plant(f"""
+[parabolic]
+theta = ["0.8*(1 + 0.024*sin(1.867*z + 0.4851))"]
+F = [["2.275 + -0.167*cos(pi*z)"]]
+Q0 = [0.223]
+[hyperbolic]
+lambda = ["6*(1 + -0.09672*cos(2.384*z))"]
+A = [["0"]]
+[coupling]
+G3_2 = [[{g32}]]
+H3_3 = [["{h33}*zeta^2"]]
+""", path="<1x0>")
+    return plant, mu_max(plant) + 1.544
+
+
+def test_scalar_observer_gains_grow_like_the_weakly_singular_cascade_term() -> None:
+    """Where the (1 - zeta)^{-1/2} term of Gamma-bar_0 (app:k2o) has the growing sign, the
+    cascade trace (and the gains) grow like exp(g), g = ``Q.singular_growth`` (the exact law of
+    ``tests/kernels/test_cascade.py``): measured d ln max|v| / dg = 1.08, 1.07 for
+    H_3^3 = -0.8, -1.0, -1.2 zeta^2 (max|L| 1.4e3, 8.2e5, 1.7e9 at N = 50); with H_3^3 of the
+    other sign g = 0 and the trace stays of order one.  The gains are what the paper's kernels
+    are: they converge in N, and no grid verifies the largest of them in floating point."""
+    logs, growth = [], []
+    for h in (-0.8, -1.0, -1.2):
+        plant, mu = _scalar_plant(-1.3116, h)
+        d = design_observer(plant, mu_o=mu, n=100, refine=0, verify=False)
+        growth.append(float(d.Q.singular_growth[0]))
+        logs.append(float(np.log(np.max(np.abs(d.Q.mirror.v)))))
+    slopes = np.diff(logs) / np.diff(growth)
+    assert np.all((slopes > 0.9) & (slopes < 1.3)), (logs, growth)
+    assert logs[-1] > 15.0
+    for h in (0.8, 1.0, 1.2):
+        plant, mu = _scalar_plant(-1.3116, h)
+        d = design_observer(plant, mu_o=mu, n=100, refine=0, verify=False)
+        assert float(d.Q.singular_growth[0]) == 0.0
+        assert np.log(np.max(np.abs(d.Q.mirror.v))) < 2.0
+
+
+def test_scalar_observer_with_large_gains_verifies_under_refinement() -> None:
+    """H_3^3 = 2 zeta^2 (the bounded sign, but a singular coefficient of -25.6): max|L| = 334,
+    converged in N; the error system's lambda_1 is hypersensitive to the gains near the sensor end
+    (their z^{-1/2} part) and converges pre-asymptotically: measured relative errors 1.09e-2,
+    6.66e-3, 3.62e-3, 1.25e-3, 6.3e-4 at N = 50, 100, 200, 400, 800."""
+    plant, mu = _scalar_plant(-1.3116, 2.0)
+    errs, sizes = [], []
+    for n in (100, 200, 400):
+        d = design_observer(plant, mu_o=mu, n=n, refine=0)
+        errs.append(d.verification.relative_error)
+        sizes.append(float(np.nanmax(np.abs(d.gains.L.values))))
+    assert errs[0] > errs[1] > errs[2] and errs[2] < 2e-3, errs
+    assert abs(sizes[2] - sizes[1]) < 1e-3 * sizes[2] and sizes[2] > 300.0
 
 
 def test_observer_gains_are_finite_where_a_jump_level_meets_a_singular_point() -> None:

@@ -119,6 +119,26 @@ def test_scalar_singular_gamma_exact_order(gamma: float) -> None:
     assert fitted_order(NS, errs) >= 3.5
 
 
+@pytest.mark.parametrize("gamma", [3.0, -3.0])
+def test_singular_growth_is_the_exact_growth_of_the_trace(gamma: float) -> None:
+    """``singular_growth`` g = b^2 Phi(1), b = Gamma_sing (pi / lambda(0))^{1/2}: for b > 0 the exact
+    trace is (b / lambda) [1 / sqrt(pi tau) + b erfcx(-b sqrt(tau))] ~ (2 b^2 / lambda) exp(g) at
+    z = 1; for b < 0 it stays bounded and g = 0."""
+    lam = 2.0
+    k = solve_cascade_kernel(lam_minus=[const(lam)], gamma_reg=scalar_gamma(0.0),
+                             gamma_sing=np.array([[gamma]]), n=80)
+    b = gamma * np.sqrt(np.pi / lam)
+    q1 = abs(float(k.q(np.array([1.0]))[0, 0, 0]))
+    exact = abs(b / lam * (1 / np.sqrt(np.pi / lam) + b * erfcx(-b * np.sqrt(1 / lam))))
+    assert q1 == pytest.approx(exact, rel=1e-5)  # the solver's own error at n = 80: 3e-6 (b = 3.76), 7e-7 (b = -3.76)
+    g = float(k.singular_growth[0])
+    if gamma > 0:
+        assert g == pytest.approx(b * b / lam, rel=1e-12)
+        assert abs(np.log(q1) - (g + np.log(2 * b * b / lam))) < 0.01
+    else:
+        assert g == 0.0 and q1 < 2.0
+
+
 def test_scalar_variable_speed_exact_order() -> None:
     """lambda(z) = 2 + sin 2z + z/2: Gamma_0 = gamma, and Gamma_0 = gamma Phi(z)^{-1/2} (given as
     Gamma_sing = gamma sqrt(lambda(0)) plus a regular part that behaves like sqrt(z))."""

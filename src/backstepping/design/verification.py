@@ -51,7 +51,9 @@ from ..plant import Plant
 from .target import target_eigenvalues
 
 __all__ = [
+    "GROWTH_NOTE",
     "SpectrumVerification",
+    "conditioning_note",
     "VERIFY_TOLERANCE",
     "pencil_eigenvalues_near",
     "verify_observer",
@@ -108,6 +110,8 @@ class SpectrumVerification:
     #: (a design whose check fails is redone on 2 N: ``state_feedback.refined``)
     kernel_grid: int | None = None
     refinements: tuple[tuple[int, float], ...] = ()
+    #: what the design knows about a failure's likely cause (e.g. :func:`conditioning_note`), "" if nothing
+    note: str = ""
 
     def as_json(self) -> dict[str, Any]:
         """The ``verification`` entry of ``design --json`` (``docs/verification.md``)."""
@@ -141,7 +145,23 @@ class SpectrumVerification:
             refined = f"; kernel grid refined to N = {self.kernel_grid} after {tried}"
         return (f"verification of the {what} {verdict}: rightmost eigenvalue {lead_s} vs target "
                 f"{self.target[0]:.4f}, relative error {self.relative_error:.1e} (tolerance {self.tolerance:.0e})"
-                + refined)
+                + refined + (f"; {self.note}" if self.note else ""))
+
+
+#: a cascade kernel whose weakly singular term amplifies its traces by more than exp(this) is
+#: named as the likely cause of a failed check (measured: the failing observers of
+#: docs/methods-observer.md section 8 have 6.0 and 13.7; those that verify at most 5.2)
+GROWTH_NOTE = 5.5
+
+
+def conditioning_note(growth: np.ndarray, *, kernel: str) -> str:
+    """The note of a failed check whose cascade kernel ``kernel`` has ``singular_growth`` g with
+    max g > ``GROWTH_NOTE`` ("" otherwise): its gains carry a factor exp(g) however right they are."""
+    g = float(np.max(growth)) if np.size(growth) else 0.0
+    if g <= GROWTH_NOTE:
+        return ""
+    return (f"ill-conditioned: the (1 - zeta)^(-1/2) term of {kernel} amplifies the kernels by about exp({g:.1f}) = "
+            f"{np.exp(g):.1e} (docs/methods-observer.md section 8); a finer kernel grid (--n) may still verify it")
 
 
 def pencil_eigenvalues_near(M: sp.spmatrix, A: sp.spmatrix, shifts: np.ndarray, *, k: int = 6) -> np.ndarray:

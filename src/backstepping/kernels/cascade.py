@@ -582,6 +582,27 @@ class CascadeKernel:
         return self._tr[k].inv(tau)
 
     @property
+    def singular_growth(self) -> np.ndarray:
+        """g_i = b_i^2 Phi_i(1) for each row i whose weakly singular diagonal term makes its trace
+        grow (0 for the others), b_i = Gamma_sing,ii (pi / lambda_i(0))^{1/2}.
+
+        Why: on the diagonal the boundary condition of (app:k2) is the Abel-type convolution equation
+        lambda(0) q - lambda(0) q * g = -g in tau = Phi(z); with g = gamma tau^{-1/2} its solution is
+        q = -(b / lambda(0)) [1 / sqrt(pi tau) + b erfcx(-b sqrt(tau))], b = gamma sqrt(pi) (exact
+        solutions of ``tests/kernels/test_cascade.py``), which grows like (2 b^2 / lambda(0))
+        exp(b^2 tau) for b > 0 and stays bounded for b < 0.  The traces (so the gains) carry the
+        factor exp(g_i): a design with a large g_i has large gains, however right they are
+        (``docs/methods-observer.md`` section 8: the regular part of Gamma_0 shifts the size, the
+        growth with b^2 Phi(1) is this one).  Q is triangular, so the diagonal sets the growth."""
+        out = np.zeros(self.m)
+        for i in range(self.m):
+            lam0 = float(_lam(self.lam_minus[i], 0.0))
+            b = float(self.gamma_sing[i, i]) * math.sqrt(math.pi / lam0)
+            if b > 0.0:
+                out[i] = b * b * float(self.transit(i, 1.0))
+        return out
+
+    @property
     def singular_points(self) -> tuple[float, ...]:
         """The z in (0, 1) where the traces q (and A0_check) may jump (the breakpoints) or have
         kinks or sqrt(z - c) behaviour (points derived from them); q is smooth in sqrt(z) between
@@ -854,6 +875,11 @@ class ObserverCascadeKernel:
     @property
     def diagnostics(self) -> SolverDiagnostics:
         return self.mirror.diagnostics
+
+    @property
+    def singular_growth(self) -> np.ndarray:
+        """The mirror's :attr:`CascadeKernel.singular_growth` (rows of Y, i.e. columns of Qb)."""
+        return self.mirror.singular_growth
 
     def _lam(self, x: np.ndarray) -> np.ndarray:
         return np.stack([_lam(f, x) for f in self.lam_minus], axis=-1)
