@@ -1156,7 +1156,9 @@ def test_whole_class_plant_closed_loop_actuated_boundary() -> None:
     k_x x does not (7.2e-5, 2.2e-5, 1.2e-5): the regular part of Q(1, .) below the interior
     singular point zeta* of its upper entries converges at order 1.5 only (0.01351, 0.01214,
     0.01168 at 1e-4 below zeta* = 0.6251 of Q_23 for n = 100, 200, 400): the cascade kernel's
-    trace there, a known limit (README).  The closed-loop eigenvalues of this plant still converge
+    trace there, a known limit (README).  Not pre-asymptotic: at n = 400 and 800 the residual is
+    6.08e-6 and 2.51e-6 (orders 1.28, 1.17, 1.72, 1.28 over n = 50 .. 800; 35 s and 154 s, measured
+    2026-12-22, fourth session).  The closed-loop eigenvalues of this plant still converge
     at order 1.9 (lambda_1 relative error 3.2e-3, 8.9e-4, 3.0e-4, 7.6e-5 for N = 50 .. 400)."""
     out = [closed_loop_residual("3x2-all", n) for n in NS]
     errs = [o[0] for o in out]
