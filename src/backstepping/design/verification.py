@@ -129,6 +129,7 @@ class SpectrumVerification:
             "passed": bool(self.passed),
             "kernel_grid": self.kernel_grid,
             "refinements": [[int(n), num(e)] for n, e in self.refinements],
+            "note": self.note,
         }
 
     def summary(self) -> str:
