@@ -354,7 +354,8 @@ def test_a_wrong_observer_is_flagged_by_its_own_check() -> None:
     assert "ill-conditioned: the (1 - zeta)^(-1/2) term of (app:k2o)" in v.summary()
 
 
-@pytest.mark.xfail(strict=True, reason="open (issue 9): the observer of this 2x0 plant gives an unstable error system")
+@pytest.mark.xfail(strict=True, reason="open (issue 9): the observer of this 2x0 plant gives an unstable error system "
+                   "(its cascade kernel amplifies by exp(13.7): docs/methods-observer.md section 8)")
 def test_observer_of_the_unstable_2x0_plant_is_right() -> None:
     plant, mu_o = _unstable_2x0()
     assert design_observer(plant, mu_o=mu_o, n=80, refine=0).verification.passed
@@ -453,7 +454,8 @@ def test_n_minus_4_observers_verify_or_are_flagged(seed_: int, right: bool) -> N
 
 
 @pytest.mark.xfail(strict=True, reason="the observer of n_- = 4 plants with H_2^3, H_3^3 is off by 1-7 % "
-                   "(README limits, docs/methods-observer.md section 7); flips when that is fixed")
+                   "(README limits, docs/methods-observer.md sections 7, 8: seed 1031's cascade kernel "
+                   "amplifies by exp(6.0)); flips when that is fixed")
 def test_n_minus_4_observer_with_integral_boundary_couplings_is_right() -> None:
     from backstepping.random_plants import random_plant
 
