@@ -1158,7 +1158,11 @@ def test_whole_class_plant_closed_loop_actuated_boundary() -> None:
     0.01168 at 1e-4 below zeta* = 0.6251 of Q_23 for n = 100, 200, 400): the cascade kernel's
     trace there, a known limit (README).  Not pre-asymptotic: at n = 400 and 800 the residual is
     6.08e-6 and 2.51e-6 (orders 1.28, 1.17, 1.72, 1.28 over n = 50 .. 800; 35 s and 154 s, measured
-    2026-12-22, fourth session).  The closed-loop eigenvalues of this plant still converge
+    2026-12-22, fourth session).  Not any kernel solver's error either: with P, K, N or Q alone
+    solved on 4n (the rest on n), or Gamma_0's grid data interpolated cubically, or the gains'
+    Gauss rules at 4x their panels, or 24 graded abscissae instead of 12, the residual at n = 50,
+    100, 200 is unchanged to 3 digits (1.09e-4, 4.52e-5, 2.02e-5): the O(h^1.3) part is made by
+    an operation on the design grid itself.  The closed-loop eigenvalues of this plant still converge
     at order 1.9 (lambda_1 relative error 3.2e-3, 8.9e-4, 3.0e-4, 7.6e-5 for N = 50 .. 400)."""
     out = [closed_loop_residual("3x2-all", n) for n in NS]
     errs = [o[0] for o in out]
