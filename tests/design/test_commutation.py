@@ -1162,7 +1162,16 @@ def test_whole_class_plant_closed_loop_actuated_boundary() -> None:
     solved on 4n (the rest on n), or Gamma_0's grid data interpolated cubically, or the gains'
     Gauss rules at 4x their panels, or 24 graded abscissae instead of 12, the residual at n = 50,
     100, 200 is unchanged to 3 digits (1.09e-4, 4.52e-5, 2.02e-5): the O(h^1.3) part is made by
-    an operation on the design grid itself.  The closed-loop eigenvalues of this plant still converge
+    an operation on the design grid itself.  Found (fourth session): the P1 representation of k_x.
+    With 8x the abscissae (kernels unchanged) the line is 1.10e-4, 2.70e-5, 6.46e-6 (order 2.02,
+    2.07).  The bounded part of Q(1, .) (and of int Q(1, s) K(s, .) ds) is c0 + c1 sqrt(b - zeta) + ...
+    on the whole interval below each of its jumps and singular points b, and P1 on the uniform grid
+    plus a grading of width w below b errs by ~h^2 w^{-1/2} in L1: with w = max(4h, 0.02) that is
+    order 1.5.  Grading over w = 0.25 (2 w n points): 5.63e-5, 2.07e-5, 5.36e-6 (fit 1.70); w = 1:
+    1.02e-4, 2.74e-5, 6.74e-6 (fit 1.96) but the gains stage 2.2x (example 1) to 4.8x (the 4x1 plant
+    of benchmarks/design.py: 1.3 -> 6.2 s) slower, every new abscissa needing its Gauss rule of
+    K; not adopted.  The way on: the integral at graded abscissae by interpolation in
+    sqrt(b - zeta) instead of a rule each.  The closed-loop eigenvalues of this plant still converge
     at order 1.9 (lambda_1 relative error 3.2e-3, 8.9e-4, 3.0e-4, 7.6e-5 for N = 50 .. 400)."""
     out = [closed_loop_residual("3x2-all", n) for n in NS]
     errs = [o[0] for o in out]
