@@ -783,6 +783,7 @@ def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64, extra_
                 cc = np.zeros((m, n))
                 cc[i, j] = c
                 singular_points.append((float(bt.zeta_star[i, j]), cc))
+    zeta, kx = _sqrt_graded(kernels, bt, zeta, kx, below, I, breaks)
     require_finite_gain("k_w", kw, z, arg="zeta")
     require_finite_gain("k_x", kx, zeta, arg="zeta")
     k_w = GainFunction(z, kw)
@@ -792,6 +793,42 @@ def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64, extra_
 
 #: graded abscissae of k_x below its jumps and below zeta = 1 (offsets h 2^-j, j = 1.._GRADE)
 _GRADE = 12
+#: abscissae of k_x per unit length and cell of the design grid below each point where Q(1, .)
+#: behaves like c0 + c1 sqrt(b - zeta) (``_sqrt_graded``)
+SQRT_GRADE = 2
+
+
+def _sqrt_graded(kernels: ControllerKernels, bt, zeta: np.ndarray, kx: np.ndarray, below: np.ndarray,  # type: ignore[no-untyped-def]
+                 I: np.ndarray, breaks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """k_x with abscissae added below each jump or singular point b of Q(1, .) and below
+    zeta = 1, graded quadratically over [b - 1, b]: b - (k / K)^2, k = 1..K, K = SQRT_GRADE n
+    (spacing h at distance 1, finer toward b).
+
+    Why: the bounded part of Q(1, .) is c0 + c1 sqrt(b - zeta) + ... on the whole interval below
+    b, not in a thin layer, and its P1 representation on the design grid (graded over
+    max(4h, 0.02) only) erred by ~h^1.5 in L1: the 3x2 plant of tests/design/test_commutation.py
+    closed its actuated line at order 1.3 (1.09e-4, 4.5e-5, 2.0e-5 for n = 50, 100, 200), with
+    these abscissae at order 2.3, 2.1 (1.02e-4, 2.05e-5, 4.9e-6).  K(1, .) and Q(1, .) are
+    evaluated at them; the integral int_zeta^1 Q(1, s) ^-K(s, zeta) ds, smooth there up to
+    (b - zeta)^{1/2} terms of its own, is interpolated linearly from the abscissae it was computed
+    at (a Gauss rule at each new abscissa made the gains stage 2-5x slower for the same order)."""
+    K = kernels.K
+    m = kernels.plant.n_minus
+    ends = np.append(breaks[(breaks > 0.0) & (breaks < 1.0)], 1.0)
+    count = SQRT_GRADE * kernels.n
+    new = (ends[:, None] - (np.arange(1.0, count + 1.0) / count)[None, :] ** 2).ravel()
+    new = np.setdiff1d(new[(new > 0.0) & (new < 1.0)], zeta)
+    if new.size == 0:
+        return zeta, kx
+    zb = zeta[below]
+    Ib = I[below].reshape(zb.size, -1)
+    I_new = np.stack([np.interp(new, zb, Ib[:, c]) for c in range(Ib.shape[1])], axis=-1).reshape((new.size,) + I.shape[1:])
+    k_new = K.K(np.ones(new.size), new, side="below")[:, :m]
+    k_new[:, :, :m] += bt.regular(new)
+    k_new -= I_new
+    allz = np.concatenate([zeta, new])
+    order = np.argsort(allz, kind="stable")
+    return allz[order], np.concatenate([kx, k_new])[order]
 
 
 def _one_sided_limit(f, b: np.ndarray, sign: np.ndarray, delta: float = 1e-10) -> np.ndarray:  # type: ignore[no-untyped-def]
