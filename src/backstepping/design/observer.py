@@ -26,8 +26,6 @@ Derivations: ``docs/methods-observer.md``.  Grid integrals use the one trapezoid
 
 from __future__ import annotations
 
-import dataclasses
-
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -883,11 +881,7 @@ def _design_observer(plant: Plant, *, mu_o: float, n: int, verify: bool) -> Obse
     from .verification import verify_observer
 
     clock.lap("gains")
-    verification = verify_observer(plant, mu_o=mu_o, gains=gains) if verify else None
-    if verification is not None and not verification.passed:
-        from .verification import conditioning_note
-
-        verification = dataclasses.replace(verification, note=conditioning_note(Q.singular_growth, kernel="(app:k2o)"))
+    verification = verify_observer(plant, mu_o=mu_o, gains=gains, singular_growth=Q.singular_growth) if verify else None
     if verify:
         clock.lap("verification")
     return ObserverDesign(kernels=kernels, couplings=couplings, N_tilde=Nt, Q=Q, gamma_sing=gamma_sing,

@@ -8,7 +8,6 @@ the gains of (sff1), (sfb2)) build on the result.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
@@ -641,11 +640,8 @@ def _design_state_feedback(
     clock.lap("cascade")
     k_w, k_x = feedback_gains(kernels, N, Q)
     clock.lap("gains")
-    verification = verify_state_feedback(plant, mu_c=mu_c, k_w=k_w, k_x=k_x) if verify else None
-    if verification is not None and not verification.passed:
-        from .verification import conditioning_note
-
-        verification = dataclasses.replace(verification, note=conditioning_note(Q.singular_growth, kernel="(app:k2)"))
+    verification = (verify_state_feedback(plant, mu_c=mu_c, k_w=k_w, k_x=k_x, singular_growth=Q.singular_growth)
+                    if verify else None)
     if verify:
         clock.lap("verification")
     return StateFeedbackDesign(

@@ -155,10 +155,11 @@ class SpectrumVerification:
 GROWTH_NOTE = 5.5
 
 
-def conditioning_note(growth: np.ndarray, *, kernel: str) -> str:
+def conditioning_note(growth: np.ndarray | None, *, kernel: str) -> str:
     """The note of a failed check whose cascade kernel ``kernel`` has ``singular_growth`` g with
-    max g > ``GROWTH_NOTE`` ("" otherwise): its gains carry a factor exp(g) however right they are."""
-    g = float(np.max(growth)) if np.size(growth) else 0.0
+    max g > ``GROWTH_NOTE`` ("" otherwise, or without g): its gains carry a factor exp(g) however
+    right they are."""
+    g = float(np.max(growth)) if growth is not None and np.size(growth) else 0.0
     if g <= GROWTH_NOTE:
         return ""
     return (f"ill-conditioned: the (1 - zeta)^(-1/2) term of {kernel} amplifies the kernels by about exp({g:.1f}) = "
@@ -229,6 +230,7 @@ def verify_spectrum(
     *, loop: str, pencil: Callable[[int, int], Pencil], target: np.ndarray,
     tolerance: float = VERIFY_TOLERANCE,
     levels: tuple[tuple[tuple[int, int], int], ...] = VERIFY_LEVELS,
+    failure_note: str = "",
 ) -> SpectrumVerification:
     """Compare the rightmost eigenvalues of ``pencil(n_w, n_x)`` (extrapolated over each level's
     pair of n_w) with ``target`` (the pass criterion and the levels of the module docstring)."""
@@ -257,17 +259,20 @@ def verify_spectrum(
     excess = max(0.0, float((ev[0].real - target[0]) / scale[0])) if ev.size else np.inf
     rel = float(max(np.max(errors[: compared.size]), excess))
     rightmost = ev[:COUNT]
+    passed = bool(rel <= tolerance)
     return SpectrumVerification(
         loop=loop, rightmost=rightmost, target=target, errors=errors, right_excess=excess,
-        relative_error=rel, tolerance=float(tolerance), passed=bool(rel <= tolerance), compared=int(compared.size),
+        relative_error=rel, tolerance=float(tolerance), passed=passed, compared=int(compared.size),
         n_w=tuple(used[0]), n_x=int(used[1]), seconds=time.perf_counter() - started, eigenvalues=ev,
-        check_error=check_error,
+        check_error=check_error, note="" if passed else failure_note,
     )
 
 
 def verify_state_feedback(plant: Plant, *, mu_c: float, k_w: Any, k_x: Any,
-                          tolerance: float = VERIFY_TOLERANCE) -> SpectrumVerification:
-    """The closed loop (plant) + (sff1), (sfb2) against target_eigenvalues - mu_c (Theorem 1)."""
+                          tolerance: float = VERIFY_TOLERANCE,
+                          singular_growth: np.ndarray | None = None) -> SpectrumVerification:
+    """The closed loop (plant) + (sff1), (sfb2) against target_eigenvalues - mu_c (Theorem 1);
+    ``singular_growth``: the design's ``Q.singular_growth``, named in the note of a failed check."""
     from ..simulate.feedback import close_loop, feedback_matrix
     from ..simulate.system import discretise
 
@@ -276,12 +281,15 @@ def verify_state_feedback(plant: Plant, *, mu_c: float, k_w: Any, k_x: Any,
         return close_loop(disc, feedback_matrix(disc, k_w=k_w, k_x=k_x))
 
     target = target_eigenvalues(plant, count=COUNT) - mu_c
-    return verify_spectrum(loop="controller", pencil=pencil, target=target, tolerance=tolerance)
+    return verify_spectrum(loop="controller", pencil=pencil, target=target, tolerance=tolerance,
+                           failure_note=conditioning_note(singular_growth, kernel="(app:k2)"))
 
 
 def verify_observer(plant: Plant, *, mu_o: float, gains: Any,
-                    tolerance: float = VERIFY_TOLERANCE) -> SpectrumVerification:
-    """The observer error system (obse) against target_eigenvalues - mu_o (Theorem 2)."""
+                    tolerance: float = VERIFY_TOLERANCE,
+                    singular_growth: np.ndarray | None = None) -> SpectrumVerification:
+    """The observer error system (obse) against target_eigenvalues - mu_o (Theorem 2);
+    ``singular_growth``: the design's ``Q.singular_growth``, named in the note of a failed check."""
     from ..simulate.observer import observer_error_system
     from ..simulate.system import discretise
 
@@ -289,4 +297,5 @@ def verify_observer(plant: Plant, *, mu_o: float, gains: Any,
         return observer_error_system(discretise(plant, n_w=nw, n_x=nx), gains)
 
     target = target_eigenvalues(plant, count=COUNT) - mu_o
-    return verify_spectrum(loop="observer", pencil=pencil, target=target, tolerance=tolerance)
+    return verify_spectrum(loop="observer", pencil=pencil, target=target, tolerance=tolerance,
+                           failure_note=conditioning_note(singular_growth, kernel="(app:k2o)"))
