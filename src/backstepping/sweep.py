@@ -774,6 +774,13 @@ def _encoded(arr: Any, value: Any, points: int) -> Any:
     return str(value)
 
 
+def _point_values(res: PointResult, run: int, arrays: Mapping[str, Any]) -> tuple[list[tuple[str, Any]], list[tuple[str, Any]]]:
+    """What one point stores, (name, value as stored): its values (those ``arrays`` has), then the
+    marks written last, its run and its status."""
+    values = [(name, _encoded(arrays[name], value, len(res.index))) for name, value in res.values.items() if name in arrays]
+    return values, [("run", float(run)), ("status", res.status)]
+
+
 def _write_points(g: Mapping[str, Any], results: Sequence[PointResult], run: int) -> None:
     """Points' results: every variable's chunk of every point, then their statuses (last: a point is
     in the store once its status is set, so a kill between the two leaves it to be computed again).
@@ -791,14 +798,9 @@ def _write_points(g: Mapping[str, Any], results: Sequence[PointResult], run: int
             await asyncio.gather(*(arr.async_array.setitem(idx, value) for arr, idx, value in pairs))
         sync(go())
 
-    values = []
-    for res in results:
-        for name, value in res.values.items():
-            if name in g:
-                arr = g[name]
-                values.append((arr, res.index, _encoded(arr, value, len(res.index))))
-    step(values)
-    step([pair for res in results for pair in ((g["run"], res.index, float(run)), (g["status"], res.index, res.status))])
+    stored = [(res.index, _point_values(res, run, g)) for res in results]
+    step([(g[name], idx, v) for idx, (values, _) in stored for name, v in values])
+    step([(g[name], idx, v) for idx, (_, marks) in stored for name, v in marks])
 
 
 # ------------------------------------------------------------------------------ running
@@ -838,23 +840,21 @@ def _load(path: Path, *, fresh: Sequence[PointResult] | None = None, run: int = 
         ds = ds.copy()
         points = len(fresh[0].index) if fresh else 0
         produced = {"status", "run"}.union(*(res.values.keys() for res in fresh))
+        filled: dict[str, np.ndarray] = {}
         for name in list(ds.data_vars):
             var = ds[name].variable
             if not points or name not in produced or tuple(var.encoding.get("chunks", ()))[:points] != (1,) * points:
                 ds[name] = var.load()
-                continue
-            if var.dtype.kind == "f":
-                data = np.full(var.shape, np.nan, dtype=var.dtype)
             else:
-                data = np.full(var.shape, "", dtype=var.dtype)
-            for res in fresh:
-                if name == "status":
-                    data[res.index] = res.status
-                elif name == "run":
-                    data[res.index] = float(run)
-                elif name in res.values:
-                    data[res.index] = _encoded(var, res.values[name], points)
-            ds[name] = var.copy(data=data)
+                filled[name] = np.full(var.shape, np.nan if var.dtype.kind == "f" else "", dtype=var.dtype)
+        variables = {name: ds[name].variable for name in filled}
+        for res in fresh:
+            values, marks = _point_values(res, run, variables)
+            for name, v in values + marks:
+                if name in filled:
+                    filled[name][res.index] = v
+        for name, data in filled.items():
+            ds[name] = variables[name].copy(data=data)
         for name in list(ds.coords):
             ds.coords[name] = ds.coords[name].variable.load()
     for name in ("status", "plant"):
