@@ -789,8 +789,8 @@ def feedback_gains(kernels: ControllerKernels, N, Q, *, panels: int = 64, extra_
 
 #: graded abscissae of k_x below its jumps and below zeta = 1 (offsets h 2^-j, j = 1.._GRADE)
 _GRADE = 12
-#: abscissae of k_x per unit length and cell of the design grid below each point where Q(1, .)
-#: behaves like c0 + c1 sqrt(b - zeta) (``_sqrt_graded``)
+#: abscissae of k_x per cell of the design grid in the grading over [b - 1, b] below each point b
+#: where Q(1, .) behaves like c0 + c1 sqrt(b - zeta) (``_sqrt_graded``)
 SQRT_GRADE = 2
 
 
