@@ -405,15 +405,21 @@ def test_scalar_observer_gains_grow_like_the_weakly_singular_cascade_term() -> N
 def test_scalar_observer_with_large_gains_verifies_under_refinement() -> None:
     """H_3^3 = 2 zeta^2 (the bounded sign, but a singular coefficient of -25.6): max|L| = 334,
     converged in N; the error system's lambda_1 is hypersensitive to the gains near the sensor end
-    (their z^{-1/2} part) and converges pre-asymptotically: measured relative errors 1.09e-2,
-    6.66e-3, 3.62e-3, 1.25e-3, 6.3e-4 at N = 50, 100, 200, 400, 800."""
+    (their z^{-1/2} part).  With L graded only over max(4h, 0.02) above z = 0 and its steps it
+    converged pre-asymptotically (relative errors 1.09e-2, 6.66e-3, 3.62e-3, 1.25e-3, 6.3e-4 at
+    N = 50 ... 800; order 0.6 over 100..400); with the sqrt grading over [b, b + 1/4]
+    (``observer._sqrt_offsets``) 4.76e-3, 2.14e-3, 7.34e-4, 1.95e-4 at N = 50 ... 400 (order 1.73
+    over 100..400, measured)."""
     plant, mu = _scalar_plant(-1.3116, 2.0)
     errs, sizes = [], []
-    for n in (100, 200, 400):
+    ns = (100, 200, 400)
+    for n in ns:
         d = design_observer(plant, mu_o=mu, n=n, refine=0)
         errs.append(d.verification.relative_error)
         sizes.append(float(np.nanmax(np.abs(d.gains.L.values))))
-    assert errs[0] > errs[1] > errs[2] and errs[2] < 2e-3, errs
+    order = -np.polyfit(np.log(ns), np.log(errs), 1)[0]
+    assert errs[0] > errs[1] > errs[2] and errs[2] < 4e-4, errs
+    assert order > 1.5, (order, errs)
     assert abs(sizes[2] - sizes[1]) < 1e-3 * sizes[2] and sizes[2] > 300.0
 
 
@@ -475,3 +481,44 @@ def test_a_design_that_fails_its_check_is_refined() -> None:
     assert v.as_json()["refinements"] == [[12, d.refinements[0][1]]]
     once = design_observer(plant, mu_o=6.0, n=12, refine=0)
     assert once.kernels.n == 12 and not once.verification.passed and once.refinements == ()
+
+
+def test_block_product_and_compose_lower_equal_their_sums() -> None:
+    """``_block_product`` (one GEMM) is the sum over s and j, ``_compose_lower`` the trapezoid rule
+    on [z_b, z_a] of the loops they replaced (seeded random kernels, N = 9)."""
+    from backstepping.design.observer import _block_product, _compose_lower
+
+    rng = np.random.default_rng(20261222)
+    n1, r, q, c = 10, 2, 3, 2
+    A = rng.standard_normal((n1, n1, r, q))
+    B = rng.standard_normal((n1, n1, q, c))
+    assert np.allclose(_block_product(A, B), np.einsum("asij,sbjk->abik", A, B), rtol=1e-13, atol=1e-13)
+    K = np.tril(np.ones((n1, n1)))[:, :, None, None] * B  # lower: K(s, zeta) = 0 for s < zeta
+    n = n1 - 1
+    ref = np.zeros((n1, n1, r, c))
+    for a in range(n1):
+        for b in range(a):
+            w = np.ones(a - b + 1)
+            w[0] = w[-1] = 0.5
+            ref[a, b] = sum(w[k] * A[a, b + k] @ K[b + k, b] for k in range(a - b + 1)) / n
+    assert np.allclose(_compose_lower(A, K), ref, rtol=1e-13, atol=1e-13)
+
+
+def test_column_integral_from_grid_samples_equals_the_rules() -> None:
+    """The Fredholm coupling's column integrals int_zeta^1 H_1^5(z, s) K-bar_-(s, zeta) ds from the
+    kernel's grid samples (cubic in s, one matrix product) equal the Gauss rules at the kernel's own
+    values to O(h^4): measured 4.2e-9 and 2.8e-10 relative at N = 40 and 80 (random seed 1017,
+    order 3.9), and the couplings' F to 5e-12 at N = 120."""
+    from backstepping.design.observer import observer_kernels
+    from backstepping.random_plants import random_plant
+
+    rp = random_plant(1017, form="feedforward")
+    assert rp.plant.has("H1_5")
+    k = observer_kernels(rp.plant, mu_o=rp.mu, n=40)
+    z = k.grid
+    rules = k.column_rules
+    H = rp.plant.block("H1_5")
+    exact = rules.integrate(np.asarray(H(z[:, None], rules.s[None, :]), dtype=float), z.size)
+    Zg, Sg = np.meshgrid(z, z, indexing="ij")
+    grid = rules.integrate_grid(H(Zg, Sg))
+    assert np.max(np.abs(grid - exact)) < 2e-8 * np.max(np.abs(exact))

@@ -301,19 +301,30 @@ def _T_w_jump_correction(kernels: ObserverKernels) -> np.ndarray | None:
     return out
 
 
+def _block_product(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """C(z_a, z_b) = sum_s A(z_a, z_s) B(z_s, z_b) for grid kernels A (N+1, S, r, q), B (S, M, q, c):
+    sum_{s, j} A[a, s, i, j] B[s, b, j, k], as one matrix product (BLAS) of A as an (N+1) r x S q
+    matrix and B as an S q x M c matrix (O(N^3) flops, a single GEMM instead of einsum's loops)."""
+    na, ns, r, q = A.shape
+    nb, c = B.shape[1], B.shape[3]
+    left = np.ascontiguousarray(A.transpose(0, 2, 1, 3)).reshape(na * r, ns * q)
+    right = np.ascontiguousarray(B.transpose(0, 2, 1, 3)).reshape(ns * q, nb * c)
+    return (left @ right).reshape(na, r, nb, c).transpose(0, 2, 1, 3)
+
+
 def _compose_lower(A: np.ndarray, K: np.ndarray) -> np.ndarray:
     """X(z, zeta) = int_zeta^z A(z, s) K(s, zeta) ds for zeta <= z (trapezoid), A (N+1, N+1, r, q),
-    K lower (N+1, N+1, q, c).  O(N^3)."""
+    K lower (N+1, N+1, q, c).  O(N^3), as one matrix product: the trapezoid rule on [z_b, z_a] is
+    h (sum_{s=b}^{a} A(z_a, z_s) K(z_s, z_b) - A(z_a, z_b) K(z_b, z_b) / 2 - A(z_a, z_a) K(z_a, z_b) / 2)."""
     n = A.shape[0] - 1
-    out = np.zeros(A.shape[:2] + (A.shape[2], K.shape[3]))
-    for a in range(1, n + 1):
-        # s from zeta to z_a: weights of the trapezoid rule on [z_b, z_a] for every b <= a
-        w = np.zeros((a + 1, a + 1))  # [b, s]
-        for b in range(a):
-            w[b, b:a + 1] = 1.0
-            w[b, b] = w[b, a] = 0.5
-        out[a, : a + 1] = np.einsum("bs,sij,sbjk->bik", w / n, A[a, : a + 1], K[: a + 1, : a + 1])
-    return out
+    idx = np.arange(n + 1)
+    A_low = np.where((idx[None, :] <= idx[:, None])[:, :, None, None], A, 0.0)  # s <= z
+    K_low = np.where((idx[:, None] >= idx[None, :])[:, :, None, None], K, 0.0)  # s >= zeta
+    full = _block_product(A_low, K_low)
+    ends = (np.einsum("abij,bjk->abik", A_low, K_low[idx, idx])
+            + np.einsum("aij,abjk->abik", A_low[idx, idx], K_low))
+    strict = (idx[None, :] < idx[:, None])[:, :, None, None]  # zeta < z (X = 0 on the diagonal)
+    return np.where(strict, (full - 0.5 * ends) / n, 0.0)
 
 
 @dataclass(frozen=True)
@@ -396,6 +407,7 @@ class _ColumnRules:
     s: np.ndarray
     wK: np.ndarray
     owner: np.ndarray
+    columns: int
 
     @staticmethod
     def build(kernels: ObserverKernels) -> _ColumnRules:
@@ -408,7 +420,27 @@ class _ColumnRules:
         wq = np.concatenate([r[1] for r in rules])
         col = np.concatenate([np.full(r[0].size, zl) for r, zl in zip(rules, z, strict=True)])
         owner = np.concatenate([np.full(r[0].size, k) for k, r in enumerate(rules)])
-        return _ColumnRules(s=sq, wK=wq[:, None, None] * np.nan_to_num(K.K_bar(sq, col)), owner=owner)
+        return _ColumnRules(s=sq, wK=wq[:, None, None] * np.nan_to_num(K.K_bar(sq, col)), owner=owner, columns=z.size)
+
+    @cached_property
+    def grid_moments(self) -> np.ndarray:
+        """M[l, column] = sum over the column's nodes of W_l(s) wK[node]: the rules applied to the
+        local cubic Lagrange basis W_l of the design grid ((N+1, N+1, n, m); ``integrate_grid``)."""
+        from .state_feedback import _stencil4
+
+        n1 = self.columns
+        i0, w = _stencil4(self.s, n1 - 1)  # (S,), (S, 4)
+        out = np.zeros((n1, n1) + self.wK.shape[1:])
+        for k in range(4):
+            np.add.at(out, (i0 + k, self.owner), w[:, k, None, None] * self.wK)
+        return out
+
+    def integrate_grid(self, H: np.ndarray) -> np.ndarray:
+        """:meth:`integrate` of H(z_a, s) from its samples on the design grid H[a, l] = H(z_a, z_l)
+        ((N+1, N+1, r, n)), interpolated in s by local cubic Lagrange (O(h^4) for a smooth H, so
+        below the rules' own error): sum_l H[a, l] M[l, column], one matrix product (BLAS) instead
+        of H at every node of every column (N^2 x 80 evaluations of a plant's kernel)."""
+        return _block_product(H, self.grid_moments)
 
     def integrate(self, Hs: np.ndarray, columns: int) -> np.ndarray:
         """sum over the nodes of column l of Hs[..., node, :, :] wK[node]: (..., columns, m, m)."""
@@ -472,8 +504,7 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
         Vt += h14[:, :, :, :m] - X
     if plant.has("H1_5"):
         h15 = plant.block("H1_5")(Zg, Sg)
-        H15s = np.asarray(plant.block("H1_5")(z[:, None], rules.s[None, :]), dtype=float)  # (N+1, S, m, n)
-        Ft += h15[:, :, :, :m] - rules.integrate(H15s, n1)
+        Ft += h15[:, :, :, :m] - rules.integrate_grid(h15)
     if plant.has("H1_2"):
         Ft -= np.einsum("aij,bjk->abik", plant.block("H1_2")(z), Kb1_plus)
     low = (Sg <= Zg)[:, :, None, None]
@@ -483,13 +514,13 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
     # (continuous; put into F), the Fredholm kernel gains int_z^1 P-bar_I F~, the local term the
     # upper kernel P-bar_I(z, zeta) L(zeta)
     n = n1 - 1
-    Ft_total = Ft + np.einsum("as,asij,sbjk->abik", trapezoid_weights(n, upper=True) / n, PbI, Ft) if np.any(Ft) else Ft
+    C = trapezoid_weights(n, upper=True) / n  # [start, s]: the trapezoid weights of [z_start, 1]
+    Ft_total = Ft + _block_product(C[:, :, None, None] * PbI, Ft) if np.any(Ft) else Ft
     if np.any(Vt):
         # W(z_a, z_b) = int_{max(z_a, z_b)}^1 P-bar_I(z_a, s) V~(s, z_b) ds: the trapezoid weights of
         # [z_b, 1] where b > a, of [z_a, 1] where b <= a
-        C = trapezoid_weights(n, upper=True) / n  # [start, s]
-        above = np.einsum("bs,asij,sbjk->abik", C, PbI, Vt)
-        below = np.einsum("as,asij,sbjk->abik", C, PbI, Vt)
+        above = _block_product(PbI, C.T[:, :, None, None] * Vt)  # sum_s C[b, s] P-bar_I(a, s) V~(s, b)
+        below = _block_product(C[:, :, None, None] * PbI, Vt)  # sum_s C[a, s] P-bar_I(a, s) V~(s, b)
         Ft_total = Ft_total + np.where((Sg > Zg)[:, :, None, None], above, below)
         corr = _T_w_jump_correction(kernels)
         if corr is not None:
@@ -685,6 +716,25 @@ def _lam_minus(plant: Plant, s: np.ndarray) -> np.ndarray:
 
 #: graded abscissae of L above z = 0 and above its steps (offsets h 2^-j, j = 1.._GRADE)
 _GRADE = 12
+#: the quadratic grading of L above z = 0 and above each of its steps b: over [b, b + SQRT_WIDTH],
+#: with spacing h / SQRT_GRADE * 2 at its far end (``_sqrt_offsets``)
+SQRT_GRADE = 2
+SQRT_WIDTH = 0.25
+
+
+def _sqrt_offsets(n: int) -> np.ndarray:
+    """Offsets w (k / K)^2, k = 1..K, K = SQRT_GRADE n w, w = SQRT_WIDTH, of the abscissae of L
+    above z = 0 and above each step b (spacing 2 w / K = h at the far end for SQRT_GRADE = 2).
+
+    Why (the observer's counterpart of ``state_feedback._sqrt_graded``): the bounded part of L is
+    b0 + b1 sqrt(z - b) + ... above each such b (the traces of Q-bar are series in sqrt), and its
+    P1 representation with a grading over max(4h, 0.02) only erred by ~h^1.5, which the error
+    system of an ill-conditioned observer amplifies (docs/methods-observer.md section 9: random
+    seed 1031, 4x2, 3.3e-2 -> 1.7e-2 at N = 200; width 1 gave the same, width 0.1 2.6e-2).  L is
+    computed at each of them as at the grid's nodes (its integral term by its own Gauss rule: a
+    linear interpolation of that term made the check worse, 1.09e-1 against 8.0e-2 at N = 100)."""
+    count = max(4, int(np.ceil(SQRT_GRADE * n * SQRT_WIDTH)))
+    return SQRT_WIDTH * (np.arange(1.0, count + 1.0) / count) ** 2
 
 
 def design_observer(plant: Plant, *, mu_o: float, n: int = 200, verify: bool = True, refine: int = 0) -> ObserverDesign:
@@ -825,7 +875,8 @@ def _design_observer(plant: Plant, *, mu_o: float, n: int, verify: bool) -> Obse
     starts = np.concatenate([[0.0], steps])
     # geometric offsets h 2^-j inside the first cell, and a quadratic grading over a width max(4h, 0.02)
     # (the sqrt-type layer of the bounded part is a few cells wide: its P1 error peaked at ~1.5 h)
-    offsets = np.concatenate([h * 2.0 ** -np.arange(1.0, _GRADE + 1.0), max(4.0 * h, 0.02) * (np.arange(1.0, 33.0) / 32.0) ** 2])
+    offsets = np.concatenate([h * 2.0 ** -np.arange(1.0, _GRADE + 1.0), max(4.0 * h, 0.02) * (np.arange(1.0, 33.0) / 32.0) ** 2,
+                              _sqrt_offsets(kernels.n)])
     graded = (starts[:, None] + offsets[None, :]).ravel()
     abscissa = np.union1d(np.union1d(z, steps), graded[graded < 1.0])
     left = np.searchsorted(abscissa, steps)  # b itself: the value from below (z -> b-)
