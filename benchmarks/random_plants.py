@@ -6,8 +6,8 @@ pattern), designs the state feedback (strict feedback form) and the observer (st
 form) at kernel grid N, and prints, per plant, the design's own spectrum check
 (``design.verification``): the relative error of the rightmost eigenvalues against the target
 spectrum, then the worst error, the failures, the largest plants and the time taken.  A design
-whose check fails is redone once on 2N (``--refine``, default 1: ``refine=`` of the design
-functions); the grid each design ended on is printed.
+whose check fails is redone on 2N, up to twice (``--refine``, default 2: ``refine=`` of the design
+functions; N = 800 needs ~3 GB for a 4x2 observer); the grid each design ended on is printed.
 
     python benchmarks/random_plants.py                      # 100 of each kind, N = 200
     python benchmarks/random_plants.py --count 20 --n 100 --kind feedback
@@ -25,7 +25,7 @@ import numpy as np
 from backstepping.random_plants import random_plant
 
 
-def run(kind: str, *, count: int, n: int, seed0: int, refine: int = 1) -> list[dict]:
+def run(kind: str, *, count: int, n: int, seed0: int, refine: int = 2) -> list[dict]:
     from backstepping.design.observer import design_observer
     from backstepping.design.state_feedback import design_state_feedback
 
@@ -79,7 +79,7 @@ def main() -> int:
     ap.add_argument("--count", type=int, default=100)
     ap.add_argument("--n", type=int, default=200, help="kernel grid")
     ap.add_argument("--seed", type=int, default=1000, help="first seed")
-    ap.add_argument("--refine", type=int, default=1, help="grid doublings a design may make when its check fails")
+    ap.add_argument("--refine", type=int, default=2, help="grid doublings a design may make when its check fails")
     args = ap.parse_args()
     kinds = ("feedback", "feedforward") if args.kind == "both" else (args.kind,)
     results = {k: run(k, count=args.count, n=args.n, seed0=args.seed, refine=args.refine) for k in kinds}

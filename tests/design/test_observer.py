@@ -459,9 +459,9 @@ def test_n_minus_4_observers_verify_or_are_flagged(seed_: int, right: bool) -> N
         assert not v.passed and v.relative_error > 10 * v.tolerance, v.summary()
 
 
-@pytest.mark.xfail(strict=True, reason="the observer of n_- = 4 plants with H_2^3, H_3^3 is off by 1-7 % "
-                   "(README limits, docs/methods-observer.md sections 7, 8: seed 1031's cascade kernel "
-                   "amplifies by exp(6.0)); flips when that is fixed")
+@pytest.mark.xfail(strict=True, reason="ill-conditioned by the paper's construction: seed 1031's cascade kernel "
+                   "amplifies by exp(6.0) (docs/methods-observer.md sections 8, 9): 1.7e-2 at N = 200, 7.3e-3 at "
+                   "N = 400, verifies at N = 800 (1.2e-3; refine=2, benchmarks/random_plants.py)")
 def test_n_minus_4_observer_with_integral_boundary_couplings_is_right() -> None:
     from backstepping.random_plants import random_plant
 

@@ -744,8 +744,8 @@ def design_observer(plant: Plant, *, mu_o: float, n: int = 200, verify: bool = T
     with these gains, on the simulator's discretisation, against the target spectrum of Theorem 2
     (:func:`~backstepping.design.verification.verify_observer`; ``design.verification``).  Where
     the check fails, the design is redone on a grid twice as fine, up to ``refine`` times
-    (:func:`~backstepping.design.state_feedback.refined`; the command line uses
-    ``state_feedback.REFINE``)."""
+    (:func:`~backstepping.design.state_feedback.refined`; the command line does not refine:
+    ``design_state_feedback``)."""
     from .state_feedback import refined
 
     return refined(lambda nn: _design_observer(plant, mu_o=mu_o, n=nn, verify=verify), plant=plant, n=n,

@@ -561,11 +561,6 @@ def decoupling_equations(kernels: ControllerKernels, couplings, *, n: int | None
     )
 
 
-#: how often the command line redoes a design whose check fails on a grid twice as fine (the
-#: Python functions do it only when asked: ``refine=``)
-REFINE = 1
-
-
 def refined(design: Callable[[int], Any], *, plant: Plant, n: int, verify: bool, refine: int) -> Any:
     """Run ``design(n)``; while its verification fails (and ``refine`` allows, and the next grid fits
     into the memory available: ``resources.py``), run it again on 2 n.  The result records the
@@ -600,9 +595,10 @@ def design_state_feedback(
     these gains, on the simulator's discretisation, against the target spectrum of Theorem 1
     (:func:`~backstepping.design.verification.verify_state_feedback`; ``design.verification``).
     Where the check fails, the design is redone on a kernel grid twice as fine, up to ``refine``
-    times (:func:`refined`; ``design.refinements`` lists the grids tried before; the command line
-    uses ``REFINE``).  A check that still fails is reported there, not raised: the design can be
-    inspected."""
+    times (:func:`refined`; ``design.refinements`` lists the grids tried before).  The command
+    line designs on the grid it is given (``--n``) and does not refine: a failed check exits with
+    status 3 and its summary says what a finer grid may do.  A check that still fails is reported
+    there, not raised: the design can be inspected."""
     return refined(lambda nn: _design_state_feedback(plant, mu_c=mu_c, n=nn, inverse_hyperbolic=inverse_hyperbolic,
                                                      verify=verify),
                    plant=plant, n=n, verify=verify, refine=refine)
