@@ -56,7 +56,6 @@ __all__ = [
     "conditioning_note",
     "VERIFY_TOLERANCE",
     "pencil_eigenvalues_near",
-    "shift_solver",
     "verify_observer",
     "verify_state_feedback",
 ]
@@ -167,69 +166,6 @@ def conditioning_note(growth: np.ndarray | None, *, kernel: str) -> str:
             f"{np.exp(g):.1e} (docs/methods-observer.md section 8); a finer kernel grid (--n) may still verify it")
 
 
-#: a row of a shifted pencil with more than this fraction of n entries is "dense" (``shift_solver``)
-DENSE_ROW = 0.125
-#: the Schur form is used from this many dense rows on (a feedback law's few rows are cheaper in
-#: the plain LU: example 1's check 0.31 s plain, 0.35 s in the Schur form)
-DENSE_ROWS_MIN = 32
-
-
-def shift_solver(S: sp.spmatrix) -> Callable[[np.ndarray], np.ndarray]:
-    """x = S^{-1} b for the shifted pencil S = A - sigma M: a sparse LU, or, where S has dense rows
-    (the integral couplings of H_1^4, H_1^5, G_1^4, G_1^5 give every w equation an entry in every
-    x column), the Schur complement on them.
-
-    With D the dense rows (more than ``DENSE_ROW`` n entries; at least ``DENSE_ROWS_MIN`` and fewer
-    than n / 2 of them) and R the
-    rest, taken as the same indices of the unknowns: S_RR = LU (sparse), X = S_RR^{-1} S_RD,
-    C = S_DD - S_DR X (dense, |D| x |D|, LAPACK LU); then x_D = C^{-1}(b_D - S_DR S_RR^{-1} b_R),
-    x_R = S_RR^{-1} b_R - X x_D.  Measured on the 4x3 observer of random seed 1017 at n_w = 192,
-    n_x = 384 (n = 3467, 776 dense rows, 2.1e6 entries): SuperLU with COLAMD makes 8.8e6 factor
-    entries in 1.09 s and solves in 7.0 ms, the Schur form factors in 0.35 s and solves in 1.6 ms;
-    the whole check of that design 25.2 s -> 7.1 s, its eigenvalues the same to 1e-10
-    (``tests/design/test_verification.py``).  Where S_RR is
-    singular, or the solve of a test vector leaves a residual above 1e-10 relative, the plain LU is
-    used."""
-    S = sp.csc_matrix(S)
-    n = S.shape[0]
-    rows = np.diff(sp.csr_matrix(S).indptr)
-    dense = np.flatnonzero(rows > DENSE_ROW * n)
-    if dense.size < DENSE_ROWS_MIN or dense.size >= n // 2:
-        return spla.splu(S).solve
-    rest = np.setdiff1d(np.arange(n), dense)
-    Sr = sp.csr_matrix(S)
-    S_R, S_D = Sr[rest], Sr[dense]
-    try:
-        lu = spla.splu(sp.csc_matrix(S_R[:, rest]))
-    except RuntimeError:  # S_RR singular at this shift
-        return spla.splu(S).solve
-    X = lu.solve(S_R[:, dense].toarray())
-    S_DR = S_D[:, rest].toarray()
-    C = S_D[:, dense].toarray() - S_DR @ X
-    import scipy.linalg as sla
-
-    try:
-        factor = sla.lu_factor(C, check_finite=True)
-    except (ValueError, sla.LinAlgError):
-        return spla.splu(S).solve
-
-    def solve(b: np.ndarray) -> np.ndarray:
-        b = np.asarray(b)
-        t = lu.solve(np.ascontiguousarray(b[rest]))
-        x_D = sla.lu_solve(factor, b[dense] - S_DR @ t)
-        out = np.empty(n, dtype=np.result_type(t, x_D))
-        out[rest] = t - X @ x_D
-        out[dense] = x_D
-        return out
-
-    probe = np.random.default_rng(1).standard_normal(n).astype(S.dtype)
-    y = solve(probe)
-    scale = float(spla.norm(S, 1)) * float(np.max(np.abs(y))) + float(np.max(np.abs(probe)))
-    if not np.all(np.isfinite(y)) or float(np.max(np.abs(S @ y - probe))) > 1e-10 * scale:
-        return spla.splu(S).solve
-    return solve
-
-
 def pencil_eigenvalues_near(M: sp.spmatrix, A: sp.spmatrix, shifts: np.ndarray, *, k: int = 6) -> np.ndarray:
     """Finite eigenvalues lambda of A v = lambda M v nearest to each shift (shift-invert Arnoldi).
 
@@ -237,12 +173,14 @@ def pencil_eigenvalues_near(M: sp.spmatrix, A: sp.spmatrix, shifts: np.ndarray, 
     lambda = sigma + 1/mu (the infinite eigenvalues of a singular M map to mu = 0).  Returns the
     union over the shifts (duplicates within 1e-7 relative removed; conjugates added for real
     pencils), sorted by decreasing real part."""
+    from ..simulate.integrate import linear_solver
+
     out: list[np.ndarray] = []
     Mc = sp.csc_matrix(M)
     for s in np.atleast_1d(shifts):
         sigma: complex | float = complex(s) if complex(s).imag != 0.0 else float(complex(s).real)
         dtype = complex if isinstance(sigma, complex) else float
-        solve = shift_solver(sp.csc_matrix(A - sigma * Mc, dtype=dtype))
+        solve = linear_solver(sp.csc_matrix(A - sigma * Mc, dtype=dtype)).solve  # Schur form on dense rows
         op = spla.LinearOperator(A.shape, matvec=lambda v, solve=solve: solve(Mc @ v), dtype=dtype)  # type: ignore[misc]
         kk = min(k, A.shape[0] - 2)
         # a fixed start vector: ARPACK's default is random, and the check must be reproducible

@@ -16,7 +16,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 __all__ = [
-    "IntegrationResult", "factorise", "integrate_dae", "consistent_initial_state", "pure_algebraic_rows", "GAMMA", "forcing_times"]
+    "IntegrationResult", "LinearSolver", "factorise", "linear_solver", "integrate_dae", "consistent_initial_state", "pure_algebraic_rows", "GAMMA", "forcing_times"]
 
 GAMMA = 1.0 - 1.0 / np.sqrt(2.0)
 
@@ -78,8 +78,8 @@ def integrate_dae(
     M = sp.csc_matrix(M)
     A = sp.csr_matrix(A)
     if block_split is None:
-        lu = factorise(sp.csc_matrix(M - g * h * A))
-        solve, nnz = lu.solve, lu.L.nnz + lu.U.nnz
+        factor = linear_solver(sp.csc_matrix(M - g * h * A))
+        solve, nnz = factor.solve, factor.nnz
     else:
         solve, nnz = _block_solver(sp.csr_matrix(M - g * h * A), block_split)
     t_out = np.linspace(0.0, t_end, n_intervals + 1)
@@ -128,6 +128,85 @@ def factorise(S: sp.csc_matrix) -> spla.SuperLU:
     return lu
 
 
+#: a row with more than this fraction of n entries is "dense" (``linear_solver``)
+DENSE_ROW = 0.125
+#: the Schur form is used from this many dense rows on (a feedback law's few rows are cheaper in
+#: the plain LU: example 1's spectrum check 0.31 s plain, 0.35 s in the Schur form)
+DENSE_ROWS_MIN = 32
+
+
+@dataclass(frozen=True)
+class LinearSolver:
+    """x = S^{-1} b (``solve``) for a factorised S; ``nnz``: entries of its factors (of the sparse
+    LU, plus |D|^2 for the dense Schur complement); ``schur``: whether the Schur form is used."""
+
+    solve: Callable[[np.ndarray], np.ndarray]
+    nnz: int
+    schur: bool
+
+
+def _plain(S: sp.csc_matrix) -> LinearSolver:
+    lu = factorise(S)
+    return LinearSolver(solve=lu.solve, nnz=lu.L.nnz + lu.U.nnz, schur=False)
+
+
+def linear_solver(S: sp.spmatrix) -> LinearSolver:
+    """Factorise S (a step matrix M - gamma h A, or a shifted pencil A - sigma M): the sparse LU of
+    :func:`factorise`, or, where S has dense rows (the integral couplings of H_1^4, H_1^5, G_1^4,
+    G_1^5 give every w equation an entry in every x column), the Schur complement on them.
+
+    With D the dense rows (more than ``DENSE_ROW`` n entries; at least ``DENSE_ROWS_MIN`` and fewer
+    than n / 2 of them) and R the rest, taken as the same indices of the unknowns: S_RR = LU
+    (sparse, :func:`factorise`), X = S_RR^{-1} S_RD, C = S_DD - S_DR X (dense, |D| x |D|, LAPACK
+    LU); then x_D = C^{-1}(b_D - S_DR S_RR^{-1} b_R), x_R = S_RR^{-1} b_R - X x_D.  Measured on the
+    4x3 observer of random seed 1017 at n_w = 192, n_x = 384 (n = 3467, 776 dense rows, 2.1e6
+    entries): SuperLU with COLAMD makes 8.8e6 factor entries in 1.09 s and solves in 7.0 ms, the
+    Schur form factors in 0.35 s and solves in 1.6 ms; that design's spectrum check 25.2 s -> 7.1 s,
+    its eigenvalues the same to 1e-10 (``tests/simulate/test_integrate.py``,
+    ``tests/design/test_verification.py``).  Where S_RR is singular, or the solve of a test vector
+    leaves a residual above 1e-10 relative, the plain LU is used."""
+    import scipy.linalg as sla
+
+    S = sp.csc_matrix(S)
+    n = S.shape[0]
+    Sr = sp.csr_matrix(S)
+    dense = np.flatnonzero(np.diff(Sr.indptr) > DENSE_ROW * n)
+    if dense.size < DENSE_ROWS_MIN or dense.size >= n // 2:
+        return _plain(S)
+    rest = np.setdiff1d(np.arange(n), dense)
+    S_R, S_D = Sr[rest], Sr[dense]
+    try:
+        lu = factorise(sp.csc_matrix(S_R[:, rest]))
+    except RuntimeError:  # S_RR singular
+        return _plain(S)
+    with np.errstate(under="ignore"):  # products of small entries underflow harmlessly
+        X = lu.solve(S_R[:, dense].toarray())
+        S_DR = S_D[:, rest].toarray()
+        C = S_D[:, dense].toarray() - S_DR @ X
+    try:
+        factor = sla.lu_factor(C, check_finite=True)
+    except (ValueError, sla.LinAlgError):
+        return _plain(S)
+
+    def solve(b: np.ndarray) -> np.ndarray:
+        b = np.asarray(b)
+        t = lu.solve(np.ascontiguousarray(b[rest]))
+        with np.errstate(under="ignore"):
+            x_D = sla.lu_solve(factor, b[dense] - S_DR @ t)
+            x_R = t - X @ x_D
+        out = np.empty(n, dtype=np.result_type(t, x_D))
+        out[rest] = x_R
+        out[dense] = x_D
+        return out
+
+    probe = np.random.default_rng(1).standard_normal(n).astype(S.dtype)
+    y = solve(probe)
+    scale = float(spla.norm(S, 1)) * float(np.max(np.abs(y))) + float(np.max(np.abs(probe)))
+    if not np.all(np.isfinite(y)) or float(np.max(np.abs(S @ y - probe))) > 1e-10 * scale:
+        return _plain(S)
+    return LinearSolver(solve=solve, nnz=lu.L.nnz + lu.U.nnz + dense.size**2, schur=True)
+
+
 def _steps(*, t_end: float, dt: float, n_out: int) -> tuple[int, int, float]:
     """(output intervals, steps per interval, step h) of :func:`integrate_dae`."""
     n_intervals = max(n_out - 1, 1)
@@ -154,12 +233,12 @@ def _block_solver(S: sp.csr_matrix, split: int) -> tuple[Callable[[np.ndarray], 
     s = split
     if S[s:, :s].nnz:
         raise ValueError("the system is not block upper triangular (the trailing rows depend on the leading unknowns)")
-    lu_e = factorise(sp.csc_matrix(S[s:, s:]))
-    lu_x = factorise(sp.csc_matrix(S[:s, :s]))
+    lu_e = linear_solver(sp.csc_matrix(S[s:, s:]))
+    lu_x = linear_solver(sp.csc_matrix(S[:s, :s]))
     S_xe = sp.csr_matrix(S[:s, s:])
 
     def solve(b: np.ndarray) -> np.ndarray:
         ye = lu_e.solve(b[s:])
         return np.concatenate([lu_x.solve(b[:s] - S_xe @ ye), ye])
 
-    return solve, lu_e.L.nnz + lu_e.U.nnz + lu_x.L.nnz + lu_x.U.nnz
+    return solve, lu_e.nnz + lu_x.nnz
