@@ -63,7 +63,8 @@ def report(kind: str, rows: list[dict], n: int) -> None:
     worst = int(np.argmax(errs))
     largest = max(rows, key=lambda r: (r["m"] + r["p"], r["m"]))
     total = sum(r["seconds"] for r in rows)
-    print(f"\n{kind}: {len(rows) - len(fails)} of {len(rows)} verified at N = {n}; worst relative error "
+    print(f"\n{kind}: {len(rows) - len(fails)} of {len(rows)} verified (designed at N = {n}, refined where the check "
+          f"failed: see the count at the end); worst relative error "
           f"{errs[worst]:.2e} (seed {rows[worst]['seed']}, {rows[worst]['m']}x{rows[worst]['p']}); "
           f"median {np.median(errs):.1e}; largest plant {largest['m']}x{largest['p']} "
           f"(error {largest['error']:.1e}); {total:.0f} s in all, {total / len(rows):.1f} s per design, "
