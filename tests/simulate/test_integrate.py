@@ -59,3 +59,20 @@ def test_a_step_in_schur_form_equals_the_plain_one(monkeypatch) -> None:  # type
     monkeypatch.setattr(integrate, "DENSE_ROW", 2.0)
     plain = run()
     assert np.max(np.abs(fast - plain)) <= 1e-12 * np.max(np.abs(plain))
+
+
+def test_dense_rows_with_a_minor_share_of_the_entries_keep_the_plain_lu() -> None:
+    """34 dense rows holding ~45 % of the entries (the rest a 41-diagonal band): SuperLU's fill is
+    moderate there (example 1's closed loop: 25 %), so the plain LU is kept."""
+    n, d = 400, 34
+    rng = np.random.default_rng(4)
+    band = sp.diags([rng.standard_normal(n - abs(k)) * (4.0 if k == 0 else 0.1) for k in range(-20, 21)],
+                    list(range(-20, 21)), format="lil")
+    band[np.arange(n), np.arange(n)] = 50.0
+    band[n - d:, :] = rng.standard_normal((d, n)) / n
+    band[np.arange(n - d, n), np.arange(n - d, n)] = 3.0
+    S = sp.csc_matrix(band)
+    rows = np.diff(sp.csr_matrix(S).indptr)
+    share = rows[rows > integrate.DENSE_ROW * n].sum() / S.nnz
+    assert 0.3 < share < integrate.DENSE_SHARE
+    assert not integrate.linear_solver(S).schur

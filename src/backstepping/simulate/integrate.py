@@ -130,9 +130,14 @@ def factorise(S: sp.csc_matrix) -> spla.SuperLU:
 
 #: a row with more than this fraction of n entries is "dense" (``linear_solver``)
 DENSE_ROW = 0.125
-#: the Schur form is used from this many dense rows on (a feedback law's few rows are cheaper in
-#: the plain LU: example 1's spectrum check 0.31 s plain, 0.35 s in the Schur form)
+#: the Schur form is used from this many dense rows on, and where they hold at least
+#: ``DENSE_SHARE`` of the entries: where they hold less, SuperLU's fill is moderate and the plain
+#: LU as fast (example 1's closed loop, G_1^4: 153 dense rows with 25 % of the entries at
+#: n_w = 192; its spectrum check 0.31 s plain, 0.35 s in the Schur form; the 4x3 observer of random
+#: seed 1017: 98 %, 25.2 s plain, 7.1 s Schur).  The plain LU also keeps the examples' numbers to
+#: the bit (the Schur form's dense products round differently with the BLAS thread count)
 DENSE_ROWS_MIN = 32
+DENSE_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -156,7 +161,7 @@ def linear_solver(S: sp.spmatrix) -> LinearSolver:
     G_1^5 give every w equation an entry in every x column), the Schur complement on them.
 
     With D the dense rows (more than ``DENSE_ROW`` n entries; at least ``DENSE_ROWS_MIN`` and fewer
-    than n / 2 of them) and R the rest, taken as the same indices of the unknowns: S_RR = LU
+    than n / 2 of them, holding at least ``DENSE_SHARE`` of the entries) and R the rest, taken as the same indices of the unknowns: S_RR = LU
     (sparse, :func:`factorise`), X = S_RR^{-1} S_RD, C = S_DD - S_DR X (dense, |D| x |D|, LAPACK
     LU); then x_D = C^{-1}(b_D - S_DR S_RR^{-1} b_R), x_R = S_RR^{-1} b_R - X x_D.  Measured on the
     4x3 observer of random seed 1017 at n_w = 192, n_x = 384 (n = 3467, 776 dense rows, 2.1e6
@@ -170,8 +175,9 @@ def linear_solver(S: sp.spmatrix) -> LinearSolver:
     S = sp.csc_matrix(S)
     n = S.shape[0]
     Sr = sp.csr_matrix(S)
-    dense = np.flatnonzero(np.diff(Sr.indptr) > DENSE_ROW * n)
-    if dense.size < DENSE_ROWS_MIN or dense.size >= n // 2:
+    per_row = np.diff(Sr.indptr)
+    dense = np.flatnonzero(per_row > DENSE_ROW * n)
+    if dense.size < DENSE_ROWS_MIN or dense.size >= n // 2 or per_row[dense].sum() < DENSE_SHARE * Sr.nnz:
         return _plain(S)
     rest = np.setdiff1d(np.arange(n), dense)
     S_R, S_D = Sr[rest], Sr[dense]
