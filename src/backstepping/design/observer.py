@@ -717,7 +717,7 @@ def _lam_minus(plant: Plant, s: np.ndarray) -> np.ndarray:
 #: graded abscissae of L above z = 0 and above its steps (offsets h 2^-j, j = 1.._GRADE)
 _GRADE = 12
 #: the quadratic grading of L above z = 0 and above each of its steps b: over [b, b + SQRT_WIDTH],
-#: with spacing h / SQRT_GRADE * 2 at its far end (``_sqrt_offsets``)
+#: with spacing 2 h / SQRT_GRADE at its far end (``_sqrt_offsets``)
 SQRT_GRADE = 2
 SQRT_WIDTH = 0.25
 
