@@ -483,27 +483,6 @@ def test_a_design_that_fails_its_check_is_refined() -> None:
     assert once.kernels.n == 12 and not once.verification.passed and once.refinements == ()
 
 
-def test_block_product_and_compose_lower_equal_their_sums() -> None:
-    """``_block_product`` (one GEMM) is the sum over s and j, ``_compose_lower`` the trapezoid rule
-    on [z_b, z_a] of the loops they replaced (seeded random kernels, N = 9)."""
-    from backstepping.design.observer import _block_product, _compose_lower
-
-    rng = np.random.default_rng(20261222)
-    n1, r, q, c = 10, 2, 3, 2
-    A = rng.standard_normal((n1, n1, r, q))
-    B = rng.standard_normal((n1, n1, q, c))
-    assert np.allclose(_block_product(A, B), np.einsum("asij,sbjk->abik", A, B), rtol=1e-13, atol=1e-13)
-    K = np.tril(np.ones((n1, n1)))[:, :, None, None] * B  # lower: K(s, zeta) = 0 for s < zeta
-    n = n1 - 1
-    ref = np.zeros((n1, n1, r, c))
-    for a in range(n1):
-        for b in range(a):
-            w = np.ones(a - b + 1)
-            w[0] = w[-1] = 0.5
-            ref[a, b] = sum(w[k] * A[a, b + k] @ K[b + k, b] for k in range(a - b + 1)) / n
-    assert np.allclose(_compose_lower(A, K), ref, rtol=1e-13, atol=1e-13)
-
-
 def test_column_integral_from_grid_samples_equals_the_rules() -> None:
     """The Fredholm coupling's column integrals int_zeta^1 H_1^5(z, s) K-bar_-(s, zeta) ds from the
     kernel's grid samples (cubic in s, one matrix product) equal the Gauss rules at the kernel's own

@@ -123,3 +123,25 @@ def test_volterra_left_application_across_a_jump() -> None:
         errs.append(np.abs(got - exact).max())
     order = np.polyfit(np.log(1.0 / np.array(Ns)), np.log(errs), 1)[0]
     assert order > 1.9, errs
+
+
+def test_block_product_and_lower_composition_equal_their_sums() -> None:
+    """``_matmul_blocks`` (one GEMM) is the sum over s and j, and ``trapezoid_compose`` with
+    lower = zeta, upper = z the trapezoid rule on [z_b, z_a] of the loops the observer's couplings
+    used before (seeded random kernels, N = 9; K lower triangular)."""
+    from backstepping.design.operators import _matmul_blocks
+
+    rng = np.random.default_rng(20261222)
+    n1, r, q, c = 10, 2, 3, 2
+    A = rng.standard_normal((n1, n1, r, q))
+    B = rng.standard_normal((n1, n1, q, c))
+    assert np.allclose(_matmul_blocks(A, B), np.einsum("asij,sbjk->abik", A, B), rtol=1e-13, atol=1e-13)
+    K = np.tril(np.ones((n1, n1)))[:, :, None, None] * B  # K(s, zeta) = 0 for s < zeta
+    n = n1 - 1
+    ref = np.zeros((n1, n1, r, c))
+    for a in range(n1):
+        for b in range(a):
+            w = np.ones(a - b + 1)
+            w[0] = w[-1] = 0.5
+            ref[a, b] = sum(w[k] * A[a, b + k] @ K[b + k, b] for k in range(a - b + 1)) / n
+    assert np.allclose(trapezoid_compose(A, K, lower="zeta", upper="z"), ref, rtol=1e-13, atol=1e-13)

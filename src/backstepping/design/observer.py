@@ -38,6 +38,7 @@ from ..kernels.parabolic import ObserverParabolicKernel, solve_observer_paraboli
 from ..kernels.volterra import inverse_parabolic_kernel, trapezoid_weights, volterra_apply
 from ..plant import Plant, PlantError
 from ..simulate.observer import require_strict_feedforward
+from .operators import _matmul_blocks, trapezoid_compose
 from .target import mu_max
 
 __all__ = [
@@ -240,7 +241,7 @@ def _coupling_jump(kernels: ObserverKernels) -> Callable[..., np.ndarray] | None
 
 
 def _compose_jump_correction(kernels: ObserverKernels, A: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
-    """What the trapezoid rule of :func:`_compose_lower` misses of int_zeta^z A(z, s) K-bar_-(s, zeta) ds
+    """What the trapezoid rule of ``trapezoid_compose`` misses of int_zeta^z A(z, s) K-bar_-(s, zeta) ds
     at the jumps of K-bar_-(., zeta): (N+1, N+1, r, n_-), to be added.
 
     Along the column zeta_b, K-bar_{r,c}(s, zeta_b) steps by -[K](s*) at the jump level s* = s*(zeta_b)
@@ -299,32 +300,6 @@ def _T_w_jump_correction(kernels: ObserverKernels) -> np.ndarray | None:
         rows = (z[:, None] <= z[kc][None, :] + 1e-12) & ok[None, :]
         out[..., jp.col] += np.where(rows[..., None], corr, 0.0)
     return out
-
-
-def _block_product(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """C(z_a, z_b) = sum_s A(z_a, z_s) B(z_s, z_b) for grid kernels A (N+1, S, r, q), B (S, M, q, c):
-    sum_{s, j} A[a, s, i, j] B[s, b, j, k], as one matrix product (BLAS) of A as an (N+1) r x S q
-    matrix and B as an S q x M c matrix (O(N^3) flops, a single GEMM instead of einsum's loops)."""
-    na, ns, r, q = A.shape
-    nb, c = B.shape[1], B.shape[3]
-    left = np.ascontiguousarray(A.transpose(0, 2, 1, 3)).reshape(na * r, ns * q)
-    right = np.ascontiguousarray(B.transpose(0, 2, 1, 3)).reshape(ns * q, nb * c)
-    return (left @ right).reshape(na, r, nb, c).transpose(0, 2, 1, 3)
-
-
-def _compose_lower(A: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """X(z, zeta) = int_zeta^z A(z, s) K(s, zeta) ds for zeta <= z (trapezoid), A (N+1, N+1, r, q),
-    K lower (N+1, N+1, q, c).  O(N^3), as one matrix product: the trapezoid rule on [z_b, z_a] is
-    h (sum_{s=b}^{a} A(z_a, z_s) K(z_s, z_b) - A(z_a, z_b) K(z_b, z_b) / 2 - A(z_a, z_a) K(z_a, z_b) / 2)."""
-    n = A.shape[0] - 1
-    idx = np.arange(n + 1)
-    A_low = np.where((idx[None, :] <= idx[:, None])[:, :, None, None], A, 0.0)  # s <= z
-    K_low = np.where((idx[:, None] >= idx[None, :])[:, :, None, None], K, 0.0)  # s >= zeta
-    full = _block_product(A_low, K_low)
-    ends = (np.einsum("abij,bjk->abik", A_low, K_low[idx, idx])
-            + np.einsum("aij,abjk->abik", A_low[idx, idx], K_low))
-    strict = (idx[None, :] < idx[:, None])[:, :, None, None]  # zeta < z (X = 0 on the diagonal)
-    return np.where(strict, (full - 0.5 * ends) / n, 0.0)
 
 
 @dataclass(frozen=True)
@@ -438,9 +413,10 @@ class _ColumnRules:
     def integrate_grid(self, H: np.ndarray) -> np.ndarray:
         """:meth:`integrate` of H(z_a, s) from its samples on the design grid H[a, l] = H(z_a, z_l)
         ((N+1, N+1, r, n)), interpolated in s by local cubic Lagrange (O(h^4) for a smooth H, so
-        below the rules' own error): sum_l H[a, l] M[l, column], one matrix product (BLAS) instead
-        of H at every node of every column (N^2 x 80 evaluations of a plant's kernel)."""
-        return _block_product(H, self.grid_moments)
+        below the rules' own error): sum_l H[a, l] M[l, column], one matrix product (BLAS,
+        ``operators._matmul_blocks``) instead of H at every node of every column (N^2 x 80
+        evaluations of a plant's kernel)."""
+        return _matmul_blocks(H, self.grid_moments)
 
     def integrate(self, Hs: np.ndarray, columns: int) -> np.ndarray:
         """sum over the nodes of column l of Hs[..., node, :, :] wK[node]: (..., columns, m, m)."""
@@ -498,7 +474,7 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
         Vt -= np.einsum("aij,abjk->abik", h13, Kb)
     if plant.has("H1_4"):
         h14 = plant.block("H1_4")(Zg, Sg) * (Sg <= Zg)[:, :, None, None]
-        X = _compose_lower(h14, Kb)
+        X = trapezoid_compose(h14, Kb, lower="zeta", upper="z")  # int_zeta^z H_1^4(z, s) K-bar(s, zeta) ds
         if kernels.jumps:
             X = X + _compose_jump_correction(kernels, lambda a, b: plant.block("H1_4")(a, b))
         Vt += h14[:, :, :, :m] - X
@@ -515,12 +491,12 @@ def observer_couplings(kernels: ObserverKernels) -> ObserverCouplings:
     # upper kernel P-bar_I(z, zeta) L(zeta)
     n = n1 - 1
     C = trapezoid_weights(n, upper=True) / n  # [start, s]: the trapezoid weights of [z_start, 1]
-    Ft_total = Ft + _block_product(C[:, :, None, None] * PbI, Ft) if np.any(Ft) else Ft
+    Ft_total = Ft + _matmul_blocks(C[:, :, None, None] * PbI, Ft) if np.any(Ft) else Ft
     if np.any(Vt):
         # W(z_a, z_b) = int_{max(z_a, z_b)}^1 P-bar_I(z_a, s) V~(s, z_b) ds: the trapezoid weights of
         # [z_b, 1] where b > a, of [z_a, 1] where b <= a
-        above = _block_product(PbI, C.T[:, :, None, None] * Vt)  # sum_s C[b, s] P-bar_I(a, s) V~(s, b)
-        below = _block_product(C[:, :, None, None] * PbI, Vt)  # sum_s C[a, s] P-bar_I(a, s) V~(s, b)
+        above = _matmul_blocks(PbI, C.T[:, :, None, None] * Vt)  # sum_s C[b, s] P-bar_I(a, s) V~(s, b)
+        below = _matmul_blocks(C[:, :, None, None] * PbI, Vt)  # sum_s C[a, s] P-bar_I(a, s) V~(s, b)
         Ft_total = Ft_total + np.where((Sg > Zg)[:, :, None, None], above, below)
         corr = _T_w_jump_correction(kernels)
         if corr is not None:
